@@ -187,6 +187,22 @@ def _read_json(file: Path) -> dict[str, Any]:
     return data
 
 
+# Options added after checkpoints were shipped, with the value that reproduces those checkpoints
+# (the dataclass default is what new runs get).
+_ADDED_OPTIONS: dict[tuple[str, str], Any] = {
+    ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
+}
+
+
+def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
+    """A config.json of an older checkpoint, with the options it predates set to what it used."""
+    for (section, name), value in _ADDED_OPTIONS.items():
+        part = data.get(section)
+        if isinstance(part, dict) and name not in part:
+            part[name] = value
+    return data
+
+
 def load(path: str | Path, device: str | None = None, with_optim: bool = False) -> Checkpoint:
     """Rebuild agent and normalisers from a checkpoint folder without pickle.
 
@@ -196,7 +212,7 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     path = resolve(path)
     meta = read_meta(path)
     try:
-        cfg = from_dict(_read_json(path / "config.json"))
+        cfg = from_dict(upgrade_config(_read_json(path / "config.json")))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/config.json does not match this cfohlr's Config ({e}); "
                               "it was written by another version") from None

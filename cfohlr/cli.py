@@ -73,7 +73,7 @@ def cmd_train(argv: list[str]) -> int:
             print(f"cfohlr train: nothing to resume in {known.out} (no {saved}); "
                   "drop --resume to start a new run", file=sys.stderr)
             return 2
-        default = from_dict(json.loads(saved.read_text()))
+        default = from_dict(ckpt_io.upgrade_config(json.loads(saved.read_text())))
     cfg = tyro.cli(Config, default=default, args=rest, prog="cfohlr train")
     out = known.out or f"runs/{known.preset}-{cfg.variant}-s{cfg.seed}"
     try:

@@ -116,6 +116,11 @@ class PPOConfig:
     encoder about the task, i.e. probing (ours; 0 = off, the paper's objective)."""
     norm_obs: bool = True
     """Running normalisation of observations fed to the policy (VariBAD: True)."""
+    norm_belief: bool = False
+    """Running normalisation of the belief features (posterior mean, log-variance, mixture
+    weights) fed to the policy and critic (VariBAD: norm_latent_for_policy = True; ours: off,
+    since it did not change ML1-reach success at 1.5M steps, docs/benchmarks.md, and the
+    shipped ML10 runs were trained without it)."""
     norm_reward: bool = True
     """Running normalisation of rewards by the std of discounted returns (VariBAD: True)."""
 

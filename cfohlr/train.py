@@ -200,6 +200,7 @@ class Trainer:
         if cfg.ppo.norm_obs:
             # After the update: the policy acted on the old statistics during this iteration.
             self.obs_rms.update(storage.prev_obs)
+        self.agent.update_belief_stats(storage.feats)  # likewise after the update
 
         elapsed = time.perf_counter() - t0
         self.state.iteration += 1

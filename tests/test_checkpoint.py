@@ -20,11 +20,14 @@ SIZES = {"obs_dim": 39, "act_dim": 4, "instr_dim": 8, "n_components": 3}
 
 def make(variant: str = "cfohlr"):
     cfg = dataclasses.replace(preset("smoke"), variant=variant)
+    # The belief normaliser on, so that its statistics make the round trip too.
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=True))
     torch.manual_seed(0)
     sizes = dict(SIZES, instr_dim=SIZES["instr_dim"] if cfg.use_language else 0,
                  n_components=cfg.n_components_for(SIZES["n_components"]))
     agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
     obs_rms.update(torch.randn(50, 39) * 3 + 1)  # non-trivial statistics must survive the trip
+    agent.update_belief_stats(torch.randn(50, agent.latent_feat_dim) * 0.3 + 0.5)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": 0, "iteration": 3,
             "env_steps": 960, "wall_time_s": 1.0}
     return cfg, meta, agent, obs_rms, scaler
@@ -52,6 +55,44 @@ def test_save_load_gives_identical_actions(tmp_path, variant):
     a1, v1 = actions_of(ck.agent, ck.obs_rms, cfg, meta["instr_dim"])
     assert torch.equal(a0, a1) and torch.equal(v0, v1)
     assert torch.equal(ck.obs_rms.mean, obs_rms.mean)
+    assert torch.equal(ck.agent.belief_rms.mean, agent.belief_rms.mean)
+
+
+def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
+    """config.json without ppo.norm_belief (checkpoints shipped before the option) loads with it
+    off, and a run of such a checkpoint resumes with it off."""
+    cfg, meta, agent, obs_rms, scaler = make("varibad")
+    old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
+    torch.manual_seed(0)
+    old_agent, _, _ = ckpt_io.build_modules(old_cfg, **{k: meta[k] for k in SIZES})
+    assert old_agent.belief_rms is None
+    ckpt_io.save(tmp_path / "ck", old_cfg, meta, old_agent, obs_rms, scaler)
+    data = json.loads((tmp_path / "ck" / "config.json").read_text())
+    del data["ppo"]["norm_belief"]
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(data))
+    ck = ckpt_io.load(tmp_path / "ck")
+    assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
+    a0, _ = actions_of(old_agent.eval(), obs_rms, old_cfg, 0)
+    a1, _ = actions_of(ck.agent, ck.obs_rms, old_cfg, 0)
+    assert torch.equal(a0, a1)
+
+
+def test_belief_normalisation_is_what_the_policy_sees():
+    """With norm_belief the policy acts on (feat - mean) / std of the running statistics."""
+    cfg, meta, agent, obs_rms, scaler = make("varibad")
+    off = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
+    torch.manual_seed(0)
+    plain, _, _ = ckpt_io.build_modules(off, **{k: meta[k] for k in SIZES})
+    plain.load_state_dict({k: v for k, v in agent.state_dict().items()
+                           if not k.startswith("belief_rms.")})
+    obs, feat = torch.randn(5, 39), torch.randn(5, agent.latent_feat_dim)
+    with torch.no_grad():
+        a_norm, _, v_norm = agent.act(obs, feat, None, deterministic=True)
+        a_hand, _, v_hand = plain.act(obs, agent.belief_rms.normalize(feat), None, deterministic=True)
+        a_raw, _, _ = plain.act(obs, feat, None, deterministic=True)
+    assert torch.allclose(a_norm, a_hand) and torch.allclose(v_norm, v_hand)
+    assert not torch.allclose(a_norm, a_raw)
+    assert torch.allclose(agent.value(obs, feat), v_norm)
 
 
 def test_run_folder_resolves_to_its_checkpoint(tmp_path):

@@ -3,7 +3,9 @@ fine head or an MLP policy, and the critic, switched by the Config variant.
 
 Shapes: B envs / meta-episodes, T steps of a meta-episode, F = latent_feat_dim, D = instruction
 embedding width, K = n_experts. `obs` given to act / evaluate_actions / value is normalised by the
-trainer; the encoder and decoders see raw observations and rewards.
+trainer; `feat` is the raw belief, which the agent normalises itself (`belief_rms`, when
+cfg.ppo.norm_belief) so that every caller of act sees the same policy. The encoder and decoders
+see raw observations and rewards.
 
 Policy: a Gaussian with state-independent learned log-std. Its mean is tanh-squashed into
 [-1, 1]; samples are not squashed (the trainer clips them before the env and keeps the unclipped
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from cfohlr.algo.normalization import RunningMeanStd
 from cfohlr.config import Config, VAEConfig
 from cfohlr.models.contrastive import holistic_contrastive_loss, local_contrastive_loss
 from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, categorical_kl_uniform, gaussian_kl
@@ -105,6 +108,11 @@ class Agent(nn.Module):
             self.policy_mlp = MLP(obs_dim + feat_dim, m.policy_hidden, act_dim)
         self.critic = MLP(obs_dim + feat_dim, m.critic_hidden, 1)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(m.init_log_std)))
+        # Running statistics of the belief features the policy and critic see (VariBAD's
+        # norm_latent_for_policy): posterior means spread ~0.3 while normalised observations
+        # have unit scale, so unnormalised the task signal is a small input. Buffers only, so
+        # it is neither a VAE nor a policy parameter, and travels in the state_dict.
+        self.belief_rms = RunningMeanStd((feat_dim,)) if cfg.ppo.norm_belief else None
 
     # ------------------------------------------------------------------ belief
     @property
@@ -119,6 +127,17 @@ class Agent(nn.Module):
         L = self.latent_dim
         return gaussian_kl(feat_after[..., :L], feat_after[..., L:2 * L],
                            feat_before[..., :L], feat_before[..., L:2 * L])
+
+    @torch.no_grad()
+    def update_belief_stats(self, feats: Tensor) -> None:
+        """Fold raw belief features (..., F) into belief_rms (no-op when norm_belief is off)."""
+        if self.belief_rms is not None:
+            self.belief_rms.update(feats)
+
+    def _policy_feat(self, feat: Tensor) -> Tensor:
+        # detach: policy gradients never reach the encoder.
+        feat = feat.detach()
+        return self.belief_rms.normalize(feat) if self.belief_rms is not None else feat
 
     def prior(self, batch: int) -> tuple[Tensor, Tensor]:
         """Belief before any transition: (feat (B, F), hidden (B, gru_hidden) zeros)."""
@@ -166,9 +185,9 @@ class Agent(nn.Module):
 
     def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False
             ) -> tuple[Tensor, Tensor, Tensor]:
-        """obs (B, obs_dim) normalised, feat (B, F), instr (B, D) -> (action (B, act_dim)
-        unclipped, logp (B,), value (B,)). deterministic: the action is the mean."""
-        feat = feat.detach()  # policy gradients never reach the encoder
+        """obs (B, obs_dim) normalised, feat (B, F) raw belief, instr (B, D) -> (action
+        (B, act_dim) unclipped, logp (B,), value (B,)). deterministic: the action is the mean."""
+        feat = self._policy_feat(feat)
         obs_feat = torch.cat([obs, feat], dim=-1)
         mean = self._action_mean(obs, feat, instr, obs_feat)
         # log N(mean + std * eps; mean, std) = -|eps|^2 / 2 - sum(log_std) - A log(2 pi) / 2:
@@ -186,9 +205,9 @@ class Agent(nn.Module):
 
     def evaluate_actions(self, obs: Tensor, feat: Tensor, instr: Tensor | None, action: Tensor
                          ) -> tuple[Tensor, Tensor, Tensor]:
-        """obs (N, obs_dim), feat (N, F), instr (N, D), action (N, act_dim) unclipped
+        """obs (N, obs_dim), feat (N, F) raw belief, instr (N, D), action (N, act_dim) unclipped
         -> (logp (N,), entropy (N,) in nats, value (N,))."""
-        feat = feat.detach()
+        feat = self._policy_feat(feat)
         obs_feat = torch.cat([obs, feat], dim=-1)
         mean = self._action_mean(obs, feat, instr, obs_feat)
         entropy = (0.5 + _HALF_LOG_2PI + self.log_std).sum().expand(obs.shape[0])
@@ -197,7 +216,7 @@ class Agent(nn.Module):
     def value(self, obs: Tensor, feat: Tensor, instr: Tensor | None = None) -> Tensor:
         """V(s, feat): obs (B, obs_dim), feat (B, F) -> (B,). instr is unused (the critic
         conditions on the belief, not the instruction)."""
-        return self.critic(torch.cat([obs, feat.detach()], dim=-1)).squeeze(-1)
+        return self.critic(torch.cat([obs, self._policy_feat(feat)], dim=-1)).squeeze(-1)
 
     # ------------------------------------------------------------------ VAE objective
     def vae_loss(self, batch: VAEBatch, vae_cfg: VAEConfig, use_hlc: bool
