@@ -12,7 +12,10 @@ Runs one meta-episode per train goal (mean actions unless --stochastic) and prin
   and a slope between says the hand follows the goal only partly (a posterior mean shrunk
   toward the middle of the goal region);
 - the mean of (end position - goal) per axis (it includes the fixed end-effector-to-fingertip
-  offset, a few cm in z).
+  offset, a few cm in z);
+- how much of the goal a linear read-out of the belief (posterior mean and log-variance) gives:
+  leave-one-out least squares from the belief after 50 / 500 / 1000 steps to the goal, as a
+  mean error in metres against always predicting the mean goal.
 """
 
 from __future__ import annotations
@@ -43,6 +46,9 @@ def main() -> None:
     ap.add_argument("checkpoint")
     ap.add_argument("--goals", type=int, default=50)
     ap.add_argument("--stochastic", action="store_true", help="sample actions (seed 0)")
+    ap.add_argument("--trace", type=int, default=0, metavar="N",
+                    help="also print hand position, reward and action of the first N goals at "
+                         "a few steps")
     args = ap.parse_args()
 
     ck = ckpt_io.load(args.checkpoint, device="cpu")
@@ -55,17 +61,27 @@ def main() -> None:
     H = ck.cfg.env.horizon
     hand = np.zeros((len(tasks), 2 * H, 3))
     reward = np.zeros((len(tasks), 2 * H))
+    action = np.zeros((len(tasks), 2 * H, 4))
 
     def hook(res, step) -> None:
         n, lo = step.n_valid, step.task_offset
         hand[lo:lo + n, step.t] = res.next_obs[:n, :3]
         reward[lo:lo + n, step.t] = res.reward[:n]
+        action[lo:lo + n, step.t] = step.env_action[:n].cpu().numpy()
 
     with open_sampler(ck.cfg, len(tasks)) as sampler:
         res = run_meta_episodes(ck.agent, tasks, sampler, instr if ck.cfg.use_language else None,
                                 ck.obs_rms if ck.cfg.ppo.norm_obs else None,
-                                deterministic=not args.stochastic, seed=0, on_step=hook)
+                                deterministic=not args.stochastic, seed=0, on_step=hook,
+                                record_latents=True)
     dist = distance_from_reward(reward, goals)
+    fmt = {"float_kind": lambda v: f"{v:+.3f}"}
+    for i in range(min(args.trace, len(tasks))):
+        print(f"goal {np.array2string(goals[i], formatter=fmt)}  success r1 / r2 "
+              f"{res.success[i, 0]:.0f} / {res.success[i, 1]:.0f}")
+        for t in (0, 10, 20, 40, 80, 150, 300, H - 1, H + 40, 2 * H - 1):
+            print(f"  step {t:4d}  hand {np.array2string(hand[i, t], formatter=fmt)}  "
+                  f"reward {reward[i, t]:5.2f}  action {np.array2string(action[i, t], formatter=fmt)}")
     mode = "sampled actions" if args.stochastic else "mean actions"
     print(f"{args.checkpoint}: {len(tasks)} train goals, {mode}, "
           f"env steps {ck.meta.get('env_steps')}")
@@ -83,6 +99,23 @@ def main() -> None:
         corr = np.corrcoef(goals[:, k], end[:, k])[0, 1]
         print(f"axis {axis}: slope of end position on goal {slope:+.2f}, correlation {corr:+.2f}, "
               f"mean (end - goal) {np.mean(end[:, k] - goals[:, k]):+.3f} m")
+    L = ck.agent.latent_dim
+    base = np.linalg.norm(goals - goals.mean(0), axis=1).mean()
+    for t in (50, H, 2 * H):
+        err = loo_linear_error(res.feats[:, t, :2 * L].astype(np.float64), goals)
+        print(f"belief after {t:>4} steps: linear read-out of the goal, leave-one-out error "
+              f"{err:.3f} m (predicting the mean goal: {base:.3f} m)")
+
+
+def loo_linear_error(x: np.ndarray, y: np.ndarray) -> float:
+    """Mean Euclidean error of leave-one-out least squares y ~ [x, 1]: x (N, F), y (N, 3)."""
+    x1 = np.hstack([x, np.ones((len(x), 1))])
+    errs = []
+    for i in range(len(x)):
+        keep = np.arange(len(x)) != i
+        w, *_ = np.linalg.lstsq(x1[keep], y[keep], rcond=None)
+        errs.append(np.linalg.norm(x1[i] @ w - y[i]))
+    return float(np.mean(errs))
 
 
 if __name__ == "__main__":
