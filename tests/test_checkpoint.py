@@ -177,3 +177,20 @@ def test_kill_9_during_save_leaves_a_loadable_checkpoint(tmp_path):
         proc.wait()
         ck = ckpt_io.load(path)  # recovers a half-renamed save too
         assert ck.meta["variant"] == "cfohlr"
+
+
+def test_training_with_belief_normalisation_saves_its_statistics(tmp_path):
+    """The trainer folds each iteration's beliefs into belief_rms, and the checkpoint keeps them."""
+    from cfohlr.config import TrainConfig
+    from cfohlr.train import Trainer
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, norm_belief=True),
+                              train=TrainConfig(total_env_steps=2 * base.steps_per_iter))
+    Trainer(cfg, tmp_path / "run", quiet=True).run()
+    ck = ckpt_io.load(tmp_path / "run")
+    T = cfg.env.meta_episode_len
+    assert ck.cfg.ppo.norm_belief
+    # two iterations of B meta-episodes of T steps (plus the initial epsilon count)
+    assert round(float(ck.agent.belief_rms.count)) == 2 * cfg.env.n_envs * T
+    assert float(ck.agent.belief_rms.var.min()) < 1.0  # real statistics, not the initial ones
