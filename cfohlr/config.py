@@ -243,9 +243,12 @@ def _presets() -> dict[str, Config]:
         train=TrainConfig(total_env_steps=4 * 80 * 4, checkpoint_every=2),
     )
     ml1 = Config(
-        env=EnvConfig(benchmark="ml1", ml1_class="reach-v3", n_envs=10, instances_per_category=10),
-        # One class: 150 PPO iterations in 1.5M steps, so more (smaller) minibatches per batch (ours).
-        ppo=_replace(base.ppo, minibatches=8),
+        # One class in 1.5M steps (ours): 5 envs make 300 PPO iterations instead of 150, clip 0.2
+        # lets each move further, and 4 VAE updates per 5k steps keep the VAE schedule's ratio.
+        # On ML1 reach this lifted mean-action success (docs/benchmarks.md); ML10 keeps SDVT's.
+        env=EnvConfig(benchmark="ml1", ml1_class="reach-v3", n_envs=5, instances_per_category=5),
+        ppo=_replace(base.ppo, minibatches=8, clip=0.2),
+        vae=_replace(base.vae, updates_per_iter=4),
         train=TrainConfig(total_env_steps=1_500_000),
     )
     ml10 = Config(train=TrainConfig(total_env_steps=20_000_000))
