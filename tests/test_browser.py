@@ -208,7 +208,11 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
     _no_exception(page)
     _shot(page, "training_finished")
     # The finished run is in the picker now.
-    page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']").click()
+    # While the sidebar reruns with the new option list, the stale picker can still be in the
+    # page next to the new one: wait until one is left.
+    picker = page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']")
+    sync_api.expect(picker).to_have_count(1, timeout=30_000)
+    picker.click()
     page.get_by_role("option", name="runs/browser-smoke").wait_for()
     page.keyboard.press("Escape")
 
