@@ -40,6 +40,12 @@ class EnvConfig:
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
+    hide_objects: bool = False
+    """Zero the object slots of every observation (positions and quaternions of the objects, now
+    and one frame before). For classes whose reward ignores the objects (reach): Meta-World draws
+    the puck's position per task, so in the observation it names the train task and lets policy
+    and decoder memorise goals instead of inferring them from rewards (ours; off = Meta-World's
+    observation, the paper's)."""
 
     @property
     def meta_episode_len(self) -> int:

@@ -428,4 +428,4 @@ def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
     # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
     B = math.ceil(n_tasks / math.ceil(n_tasks / B))
     return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
-                   seed, goal_observable=goal_observable)
+                   seed, goal_observable=goal_observable, hide_objects=cfg.env.hide_objects)

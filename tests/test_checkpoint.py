@@ -59,8 +59,8 @@ def test_save_load_gives_identical_actions(tmp_path, variant):
 
 
 def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
-    """config.json without ppo.norm_belief (checkpoints shipped before the option) loads with it
-    off, and a run of such a checkpoint resumes with it off."""
+    """config.json without ppo.norm_belief and env.hide_objects (checkpoints shipped before the
+    options) loads with both off."""
     cfg, meta, agent, obs_rms, scaler = make("varibad")
     old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
     torch.manual_seed(0)
@@ -69,9 +69,11 @@ def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
     ckpt_io.save(tmp_path / "ck", old_cfg, meta, old_agent, obs_rms, scaler)
     data = json.loads((tmp_path / "ck" / "config.json").read_text())
     del data["ppo"]["norm_belief"]
+    del data["env"]["hide_objects"]
     (tmp_path / "ck" / "config.json").write_text(json.dumps(data))
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
+    assert ck.cfg.env.hide_objects is False
     a0, _ = actions_of(old_agent.eval(), obs_rms, old_cfg, 0)
     a1, _ = actions_of(ck.agent, ck.obs_rms, old_cfg, 0)
     assert torch.equal(a0, a1)
@@ -194,3 +196,24 @@ def test_training_with_belief_normalisation_saves_its_statistics(tmp_path):
     # two iterations of B meta-episodes of T steps (plus the initial epsilon count)
     assert round(float(ck.agent.belief_rms.count)) == 2 * cfg.env.n_envs * T
     assert float(ck.agent.belief_rms.var.min()) < 1.0  # real statistics, not the initial ones
+
+
+def test_training_with_hidden_objects_never_sees_them(tmp_path):
+    """With env.hide_objects the trainer's observations (hence the saved obs statistics) have
+    zero object columns, and the checkpoint evaluates with the objects hidden too."""
+    from cfohlr.config import TrainConfig
+    from cfohlr.rollout import open_sampler
+    from cfohlr.tasks.sampler import OBJECT_COLUMNS
+    from cfohlr.train import Trainer
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, hide_objects=True),
+                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    Trainer(cfg, tmp_path / "run", quiet=True).run()
+    ck = ckpt_io.load(tmp_path / "run")
+    assert ck.cfg.env.hide_objects
+    mean, var = ck.obs_rms.mean, ck.obs_rms.var
+    assert torch.all(mean[OBJECT_COLUMNS] == 0) and torch.all(var[OBJECT_COLUMNS] < 1e-6)
+    assert float(var[:3].min()) > 1e-6  # the hand moved
+    with open_sampler(ck.cfg, 1) as s:
+        assert s.hide_objects

@@ -166,4 +166,11 @@ def test_open_sampler_balances_batches():
     with open_sampler(cfg, 5, n_envs=4, n_workers=0, horizon=7) as s:
         assert (s.n_envs, s.horizon, s.n_roll) == (3, 7, cfg.env.n_roll)  # 3 + 2, not 4 + 1
     with open_sampler(cfg, 1) as s:
-        assert s.n_envs == 1 and s.n_workers == 0
+        assert s.n_envs == 1 and s.n_workers == 0 and not s.hide_objects
+
+
+def test_open_sampler_hides_objects_as_the_checkpoint_was_trained():
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, hide_objects=True))
+    with open_sampler(cfg, 2, n_workers=0, horizon=7) as s:
+        assert s.hide_objects

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import warnings
@@ -138,6 +139,27 @@ def test_meta_episode_stats_per_rollout():
         stats.add(res(1, [0, 0], [0, 0]))
 
 
+def test_hide_objects_zeroes_only_the_object_columns(mix):
+    """Same actions with and without hide_objects: the object slots (current and previous frame)
+    are zero in every observation, and hand, gripper, reward and success are unchanged."""
+    from cfohlr.tasks.sampler import OBJECT_COLUMNS
+
+    acts = _actions(len(mix), 12)
+    with Sampler(4, 0, 5, 3, seed=1) as s:
+        shown = _trajectory(s, mix, acts)
+    with Sampler(4, 2, 5, 3, seed=1, hide_objects=True) as s:
+        hidden = _trajectory(s, mix, acts)
+    keep = np.setdiff1d(np.arange(Sampler.obs_dim), OBJECT_COLUMNS)
+    assert len(OBJECT_COLUMNS) == 28 and {0, 1, 2, 3, 18, 19, 20, 21}.issubset(keep)
+    assert np.abs(shown[0].obs[:, OBJECT_COLUMNS]).sum() > 0  # the objects are there to hide
+    for a, b in zip(shown, hidden):
+        for name in ("obs", "next_obs"):
+            np.testing.assert_array_equal(getattr(b, name)[:, OBJECT_COLUMNS], 0.0)
+            np.testing.assert_array_equal(getattr(a, name)[:, keep], getattr(b, name)[:, keep])
+        np.testing.assert_array_equal(a.reward, b.reward)
+        np.testing.assert_array_equal(a.success, b.success)
+
+
 def test_same_trajectory_for_same_actions_in_every_layout(mix):
     acts = _actions(len(mix), 10)
     with Sampler(4, 0, 5, 2, seed=1) as s:
@@ -253,3 +275,6 @@ def test_from_config():
     with Sampler.from_config(cfg, seed=0) as s:
         assert (s.n_envs, s.n_workers, s.horizon, s.n_roll) == (3, 0, 40, 2)
         assert s.meta_episode_len == 80
+        assert not s.hide_objects
+    with Sampler.from_config(dataclasses.replace(cfg, hide_objects=True), seed=0) as s:
+        assert s.hide_objects

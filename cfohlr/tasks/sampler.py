@@ -41,6 +41,9 @@ OBS_DIM = 39
 """Meta-World v3 observation width (hand, gripper, objects, the previous frame, goal)."""
 ACT_DIM = 4
 """Meta-World v3 action width (xyz displacement, gripper effort), each in [-1, 1]."""
+OBJECT_COLUMNS = np.r_[4:18, 22:36]
+"""Columns of the objects (two objects x position + quaternion) in the current and previous
+frame of a Meta-World v3 observation: what Sampler(hide_objects=True) zeroes."""
 MAX_PATH_LENGTH = 500
 """Meta-World envs refuse to step past 500 steps without a reset, so H <= 500."""
 
@@ -262,6 +265,7 @@ class Sampler:
     n_workers=0 steps all envs in this process; otherwise n_workers processes (at most n_envs)
     each step a contiguous block of envs. goal_observable=True puts the goal into the obs (for
     tests with Meta-World's scripted experts); the default is the benchmarks' goal-hidden envs.
+    hide_objects=True zeroes OBJECT_COLUMNS of every observation returned (EnvConfig.hide_objects).
     step() = step_async() + step_wait(); between the two the caller may compute (e.g. actions of
     another sampler's envs: double buffering). Use as a context manager or call close().
     """
@@ -278,6 +282,7 @@ class Sampler:
         seed: int = 0,
         *,
         goal_observable: bool = False,
+        hide_objects: bool = False,
         start_method: str = "forkserver",
     ) -> None:
         if n_envs < 1:
@@ -295,6 +300,7 @@ class Sampler:
         self.n_roll = n_roll
         self.seed = seed
         self.goal_observable = goal_observable
+        self.hide_objects = hide_objects
         self._t: int | None = None  # steps taken in this meta-episode; None: not reset yet
         self._pending: int | None = None  # rollout index of a step started by step_async
         self._tasks: tuple[TaskSpec, ...] | None = None
@@ -314,7 +320,7 @@ class Sampler:
     def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool = False) -> Sampler:
         """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll)."""
         return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
-                   goal_observable=goal_observable)
+                   goal_observable=goal_observable, hide_objects=env.hide_objects)
 
     def _start_workers(self, start_method: str) -> None:
         import multiprocessing as mp
@@ -400,7 +406,7 @@ class Sampler:
                 self._send(w, _CMD_RESET)
             self._collect(_STEP_TIMEOUT_S)
         self._t = 0
-        return self._buf.obs.copy()
+        return self._observed(self._buf.obs.copy())
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env once with actions (B, act_dim) in [-1, 1] (clipped again here)."""
@@ -446,9 +452,9 @@ class Sampler:
         rollout_end = self._t % self.horizon == 0
         meta_end = self._t == self.meta_episode_len
         buf = self._buf
-        next_obs = buf.next_obs.copy()
+        next_obs = self._observed(buf.next_obs.copy())
         return StepResult(
-            obs=buf.obs.copy() if rollout_end and not meta_end else next_obs.copy(),
+            obs=self._observed(buf.obs.copy()) if rollout_end and not meta_end else next_obs.copy(),
             next_obs=next_obs,
             reward=buf.reward.copy(),
             success=buf.success.copy(),
@@ -456,6 +462,11 @@ class Sampler:
             meta_done=np.full(self.n_envs, meta_end),
             rollout_index=rollout_index,
         )
+
+    def _observed(self, obs: np.ndarray) -> np.ndarray:
+        if self.hide_objects:
+            obs[:, OBJECT_COLUMNS] = 0.0
+        return obs
 
     def close(self) -> None:
         """Stop the workers and free the envs (idempotent)."""
