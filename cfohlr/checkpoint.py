@@ -192,6 +192,7 @@ def _read_json(file: Path) -> dict[str, Any]:
 _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
     ("env", "hide_objects"): False,  # before it, every observation had its objects
+    ("env", "goal_observable"): False,  # before it, every run was goal-hidden
 }
 
 

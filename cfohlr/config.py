@@ -46,6 +46,10 @@ class EnvConfig:
     the puck's position per task, so in the observation it names the train task and lets policy
     and decoder memorise goals instead of inferring them from rewards (ours; off = Meta-World's
     observation, the paper's)."""
+    goal_observable: bool = False
+    """Oracle setting for calibration, not meta-RL: put the goal into the observation (Meta-World's
+    non-partially-observable envs), so nothing is left to infer. Off = the benchmarks' goal-hidden
+    envs (the paper's)."""
 
     @property
     def meta_episode_len(self) -> int:

@@ -31,7 +31,7 @@ import numpy as np
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import stats
 from cfohlr.evaluate import EVAL_FILE, EvaluationError, aggregate, is_stale, read_eval
-from cfohlr.ship import CARD_FILE, LATENT_FILE
+from cfohlr.ship import CARD_FILE, LATENT_FILE, benchmark_label
 
 VARIANT_ORDER = ("cfohlr", "no_c2f", "no_hlc", "gmvae", "varibad")
 VARIANT_COLOURS = {"cfohlr": "#1f77b4", "no_c2f": "#ff7f0e", "no_hlc": "#2ca02c",
@@ -74,11 +74,8 @@ class Shipped:
 
     @property
     def benchmark(self) -> str:
-        """"ml10", or "ml1 (push-v3)" for the one-class benchmarks."""
-        bench = str(self.meta.get("benchmark", self.env.get("benchmark", "?")))
-        if self.env.get("benchmark") in ("ml1", "smoke"):
-            bench += f" ({self.env.get('ml1_class')})"
-        return bench
+        """"ml10", or "ml1 (push-v3)" for the one-class benchmarks (ship.benchmark_label)."""
+        return benchmark_label(self.env, self.meta)
 
     @property
     def stale(self) -> bool:

@@ -417,10 +417,11 @@ def find_task(benchmark: Benchmark, task_id: str, split: str | None = None) -> T
 
 def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
                  n_workers: int | None = None, horizon: int | None = None,
-                 n_roll: int | None = None, seed: int = 0, goal_observable: bool = False
+                 n_roll: int | None = None, seed: int = 0, goal_observable: bool | None = None
                  ) -> Sampler:
     """A sampler for n_tasks meta-episodes laid out as the checkpoint's config says (n_envs at
-    most n_tasks; horizon and n_roll overridable, e.g. short horizons in tests)."""
+    most n_tasks; horizon and n_roll overridable, e.g. short horizons in tests; goal_observable
+    None = the config's)."""
     B = max(1, min(n_envs or cfg.env.n_envs, n_tasks))
     if n_workers is None:
         # Forkserver workers cost ~1 s to start: not worth it for a handful of envs.
@@ -428,4 +429,6 @@ def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
     # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
     B = math.ceil(n_tasks / math.ceil(n_tasks / B))
     return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
-                   seed, goal_observable=goal_observable, hide_objects=cfg.env.hide_objects)
+                   seed, hide_objects=cfg.env.hide_objects,
+                   goal_observable=cfg.env.goal_observable if goal_observable is None
+                   else goal_observable)

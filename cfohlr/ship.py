@@ -150,11 +150,23 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s"
 
 
-def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
-    bench = str(ck.meta.get("benchmark", ck.cfg.env.benchmark))
-    if ck.cfg.env.benchmark in ("ml1", "smoke"):
-        bench += f" ({ck.cfg.env.ml1_class})"
+def benchmark_label(env: dict[str, Any], meta: dict[str, Any]) -> str:
+    """"ml10", "ml1 (reach-v3)", plus what differs from Meta-World's observation, from a
+    checkpoint's config.json "env" section and meta.json (what card and report group by)."""
+    bench = str(meta.get("benchmark", env.get("benchmark", "?")))
+    if env.get("benchmark") in ("ml1", "smoke"):
+        bench += f" ({env.get('ml1_class')})"
+    if env.get("goal_observable"):
+        bench += ", goal in the observation (oracle, nothing to infer)"
+    if env.get("hide_objects"):
+        bench += ", object positions hidden from the observation"
     return bench
+
+
+def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
+    from cfohlr.config import to_dict
+
+    return benchmark_label(to_dict(ck.cfg)["env"], ck.meta)
 
 
 def _last_progress(folder: Path) -> dict[str, str]:

@@ -59,8 +59,8 @@ def test_save_load_gives_identical_actions(tmp_path, variant):
 
 
 def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
-    """config.json without ppo.norm_belief and env.hide_objects (checkpoints shipped before the
-    options) loads with both off."""
+    """config.json without ppo.norm_belief, env.hide_objects and env.goal_observable (checkpoints
+    shipped before the options) loads with them off."""
     cfg, meta, agent, obs_rms, scaler = make("varibad")
     old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
     torch.manual_seed(0)
@@ -70,10 +70,11 @@ def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
     data = json.loads((tmp_path / "ck" / "config.json").read_text())
     del data["ppo"]["norm_belief"]
     del data["env"]["hide_objects"]
+    del data["env"]["goal_observable"]
     (tmp_path / "ck" / "config.json").write_text(json.dumps(data))
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
-    assert ck.cfg.env.hide_objects is False
+    assert ck.cfg.env.hide_objects is False and ck.cfg.env.goal_observable is False
     a0, _ = actions_of(old_agent.eval(), obs_rms, old_cfg, 0)
     a1, _ = actions_of(ck.agent, ck.obs_rms, old_cfg, 0)
     assert torch.equal(a0, a1)

@@ -19,7 +19,7 @@ from cfohlr.rollout import (
     run_meta_episodes,
     select_tasks,
 )
-from cfohlr.tasks import Sampler, load_benchmark_by_name
+from cfohlr.tasks import Sampler, load_benchmark, load_benchmark_by_name
 
 # Meta-World's experts warn about their own gains at every step.
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")
@@ -169,8 +169,12 @@ def test_open_sampler_balances_batches():
         assert s.n_envs == 1 and s.n_workers == 0 and not s.hide_objects
 
 
-def test_open_sampler_hides_objects_as_the_checkpoint_was_trained():
+def test_open_sampler_observes_as_the_checkpoint_was_trained():
     base = preset("smoke")
     cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, hide_objects=True))
     with open_sampler(cfg, 2, n_workers=0, horizon=7) as s:
-        assert s.hide_objects
+        assert s.hide_objects and not s.goal_observable
+    oracle = dataclasses.replace(base, env=dataclasses.replace(base.env, goal_observable=True))
+    with open_sampler(oracle, 2, n_workers=0, horizon=7) as s:
+        s.set_tasks(load_benchmark(oracle.env).train_tasks[:2])
+        assert np.all(np.abs(s.reset()[:, -3:]).sum(1) > 0)  # the goal is in the observation

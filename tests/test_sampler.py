@@ -276,5 +276,8 @@ def test_from_config():
         assert (s.n_envs, s.n_workers, s.horizon, s.n_roll) == (3, 0, 40, 2)
         assert s.meta_episode_len == 80
         assert not s.hide_objects
+        assert not s.goal_observable
     with Sampler.from_config(dataclasses.replace(cfg, hide_objects=True), seed=0) as s:
         assert s.hide_objects
+    with Sampler.from_config(dataclasses.replace(cfg, goal_observable=True), seed=0) as s:
+        assert s.goal_observable

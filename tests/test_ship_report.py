@@ -335,3 +335,17 @@ def test_workbench_opens_on_the_best_shipped_checkpoint(shipped: Path, tmp_path:
     at.run()
     assert not at.exception, [e.message for e in at.exception]
     assert at.sidebar.selectbox[0].value == str(best.resolve())
+
+
+def test_benchmark_label_names_observation_changes() -> None:
+    """Card and report group and label checkpoints by this: an oracle or a hidden-object run is
+    never pooled with Meta-World-observation seeds of the same variant."""
+    from cfohlr.ship import benchmark_label
+
+    env = {"benchmark": "ml1", "ml1_class": "reach-v3"}
+    assert benchmark_label(env, {}) == "ml1 (reach-v3)"
+    assert benchmark_label({"benchmark": "ml10"}, {"benchmark": "ml10"}) == "ml10"
+    hidden = benchmark_label(env | {"hide_objects": True}, {})
+    oracle = benchmark_label(env | {"goal_observable": True}, {})
+    assert len({hidden, oracle, "ml1 (reach-v3)"}) == 3
+    assert "oracle" in oracle and "hidden" in hidden

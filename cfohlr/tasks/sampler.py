@@ -317,8 +317,12 @@ class Sampler:
             self._start_workers(start_method)
 
     @classmethod
-    def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool = False) -> Sampler:
-        """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll)."""
+    def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool | None = None
+                    ) -> Sampler:
+        """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll,
+        hide_objects, goal_observable unless given)."""
+        if goal_observable is None:
+            goal_observable = env.goal_observable
         return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
                    goal_observable=goal_observable, hide_objects=env.hide_objects)
 
