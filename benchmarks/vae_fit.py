@@ -69,10 +69,21 @@ def fit(args: argparse.Namespace) -> None:
     n_train = n - args.held_out
     if args.truncate:
         data |= {k: data[k][: args.truncate] for k in SEQ_KEYS}
+    if args.hide_objects:  # as env.hide_objects would have logged them
+        from cfohlr.tasks.sampler import OBJECT_COLUMNS
+
+        for k in ("prev_obs", "next_obs"):
+            data[k] = data[k].clone()
+            data[k][..., OBJECT_COLUMNS] = 0.0
+    if args.standardise:  # the VAE sees (s - mean) / std of the training episodes' states
+        flat = data["prev_obs"][:, :n_train].reshape(-1, data["prev_obs"].shape[-1])
+        mu, sd = flat.mean(0), flat.std(0).clamp_min(1e-2)
+        data |= {k: (data[k] - mu) / sd for k in ("prev_obs", "next_obs")}
     cfg = preset("ml1")
     cfg = dataclasses.replace(
         cfg, variant="varibad",
-        vae=dataclasses.replace(cfg.vae, lr=args.lr, kl_weight=args.kl, updates_per_iter=1))
+        vae=dataclasses.replace(cfg.vae, lr=args.lr, kl_weight=args.kl, updates_per_iter=1),
+        model=dataclasses.replace(cfg.model, reward_decoder_input=args.reward_input))
     obs_dim, act_dim = data["prev_obs"].shape[-1], data["actions"].shape[-1]
     agent, _, _ = ckpt_io.build_modules(cfg, obs_dim, act_dim, 384, 1)
     opt = torch.optim.Adam(agent.vae_parameters(), lr=args.lr)
@@ -109,9 +120,12 @@ def probe(agent, data: dict[str, torch.Tensor], n_train: int, step: int) -> dict
     idx = torch.arange(T).unsqueeze(0)
     dec = agent.reward_decoder
     r = data["rewards"][:, held]
-    own = dec.decode_pairs(z.unsqueeze(0), data["prev_obs"][:, held], data["actions"][:, held], idx)
-    other = dec.decode_pairs(z.roll(1, 0).unsqueeze(0), data["prev_obs"][:, held],
-                             data["actions"][:, held], idx)
+    if agent.reward_from_next_state:
+        obs, act = data["next_obs"][:, held], None
+    else:
+        obs, act = data["prev_obs"][:, held], data["actions"][:, held]
+    own = dec.decode_pairs(z.unsqueeze(0), obs, act, idx)
+    other = dec.decode_pairs(z.roll(1, 0).unsqueeze(0), obs, act, idx)
     goals = data["goals"].numpy()
     ridge = RidgeCV(alphas=np.logspace(-3, 3, 13)).fit(mean[t, :n_train].numpy(), goals[:n_train])
     err = np.linalg.norm(ridge.predict(z.numpy()) - goals[n_train:], axis=1).mean() * 100
@@ -139,6 +153,11 @@ def main() -> None:
     f.add_argument("--probe-step", type=int, default=100, help="z_t after this many steps")
     f.add_argument("--report-every", type=int, default=100)
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--reward-input", choices=("transition", "next_state"), default="transition",
+                   help="model.reward_decoder_input")
+    f.add_argument("--hide-objects", action="store_true", help="zero the object columns first")
+    f.add_argument("--standardise", action="store_true",
+                   help="feed the VAE standardised states (per column, training episodes' stats)")
     args = parser.parse_args()
     if args.cmd == "collect":
         collect(args.run, args.iterations, args.out)

@@ -193,6 +193,7 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
     ("env", "hide_objects"): False,  # before it, every observation had its objects
     ("env", "goal_observable"): False,  # before it, every run was goal-hidden
+    ("model", "reward_decoder_input"): "transition",  # before it, the decoder read (s_t, a_t)
 }
 
 

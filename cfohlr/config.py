@@ -78,6 +78,10 @@ class ModelConfig:
     """K_y, mixture components of q(y|h). 0 = the number of train categories (paper). varibad forces 1."""
     decoder_hidden: tuple[int, ...] = (64, 32)
     """Hidden sizes of the reward and state decoders (VariBAD: 64, 32)."""
+    reward_decoder_input: Literal["transition", "next_state"] = "transition"
+    """What the reward decoder reads besides z: "transition" = (s_t, a_t) (ours, the first
+    version), "next_state" = s_{t+1} only (VariBAD's default: input_prev_state and input_action
+    off), which leaves it the reward's function of where the hand ended up, not the dynamics."""
     decode_state: bool = True
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4

@@ -171,6 +171,29 @@ def test_decode_pairs_equals_decoding_each_pair() -> None:
             torch.testing.assert_close(out[m, d], dec(z[m], obs[j], act[j]))
 
 
+def test_reward_decoder_on_the_next_state_reads_s_next_only() -> None:
+    """model.reward_decoder_input = "next_state" (VariBAD's): r_hat = f(s_{t+1}, z), no action
+    input; with the z weights zeroed, reward_loss is the squared error of f(s_{t+1}) over every
+    step (a hand computation), not of f(s_t)."""
+    base = small_cfg("varibad", elbo_timesteps=100, decode_timesteps=100)
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
+                                                              reward_decoder_input="next_state"))
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 1)
+    dec = agent.reward_decoder
+    assert dec.action_embed is None and dec.first.in_features == cfg.model.latent_dim + cfg.model.state_embed_dim
+    with torch.no_grad():
+        dec.first.weight[:, : cfg.model.latent_dim] = 0.0
+    batch = make_batch(t=9)
+    _, metrics = agent.vae_loss(batch, cfg.vae, False)
+    z0 = torch.zeros(cfg.model.latent_dim)
+    with torch.no_grad():
+        on_next = (dec(z0, batch.next_obs, None) - batch.rewards).pow(2).mean()
+        on_prev = (dec(z0, batch.prev_obs, None) - batch.rewards).pow(2).mean()
+    assert metrics["reward_loss"] == pytest.approx(float(on_next), rel=1e-5)
+    assert float(on_next) != pytest.approx(float(on_prev), rel=1e-3)
+
+
 # ---------------------------------------------------------------- KL terms
 
 

@@ -87,8 +87,11 @@ class Agent(nn.Module):
         # VAE. Construction order is fixed so that torch.manual_seed fixes every weight.
         self.encoder = TaskEncoder(obs_dim, act_dim, m, n_components)
         self.latent_prior = MixturePrior(n_components, m.latent_dim)
-        self.reward_decoder = TransitionDecoder(m.latent_dim, obs_dim, act_dim, 1, m.decoder_hidden,
-                                                m.state_embed_dim, m.action_embed_dim)
+        self.reward_from_next_state = m.reward_decoder_input == "next_state"
+        self.reward_decoder = TransitionDecoder(m.latent_dim, obs_dim,
+                                                0 if self.reward_from_next_state else act_dim, 1,
+                                                m.decoder_hidden, m.state_embed_dim,
+                                                m.action_embed_dim)
         self.state_decoder = (TransitionDecoder(m.latent_dim, obs_dim, act_dim, obs_dim,
                                                 m.decoder_hidden, m.state_embed_dim,
                                                 m.action_embed_dim)
@@ -253,7 +256,10 @@ class Agent(nn.Module):
         z = enc.sample(post)                                                     # (M, B, L)
         n_dec = min(vae_cfg.decode_timesteps, n_steps)
         d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
-        r_hat = self.reward_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
+        if self.reward_from_next_state:
+            r_hat = self.reward_decoder.decode_pairs(z, batch.next_obs, None, d_idx)
+        else:
+            r_hat = self.reward_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
         reward_loss = (r_hat - batch.rewards[d_idx]).pow(2).mean()
         if self.state_decoder is not None:
             s_hat = self.state_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
