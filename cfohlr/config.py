@@ -173,6 +173,13 @@ class VAEConfig:
     decoding every step from every latent is quadratic in T)."""
     decode_timesteps: int = 64
     """Transitions decoded per sampled latent (ours)."""
+    norm_obs: bool = False
+    """Standardise the states the encoder and decoders read, (s - mean) / max(std, 1 cm), with
+    running statistics kept in the agent and updated after each iteration (ours; off = raw
+    states, as VariBAD). Raw, the hand moves a few cm in inputs of scale ~1, so the first layers
+    need large weights before the reward fit can resolve the goal; standardised, the offline fit
+    of benchmarks/vae_fit.py reaches a given reward error in fewer updates (docs/benchmarks.md).
+    The reconstruction targets stay raw."""
 
 
 @dataclass(frozen=True)

@@ -203,6 +203,7 @@ class Trainer:
             # After the update: the policy acted on the old statistics during this iteration.
             self.obs_rms.update(storage.prev_obs)
         self.agent.update_belief_stats(storage.feats)  # likewise after the update
+        self.agent.update_vae_obs_stats(storage.next_obs)  # the encoder read these raw
 
         elapsed = time.perf_counter() - t0
         self.state.iteration += 1

@@ -12,8 +12,12 @@ class RunningMeanStd(nn.Module):
     Statistics are float64 buffers, so they travel in the state_dict / safetensors file.
     """
 
-    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4, clip: float = 10.0):
+    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4, clip: float = 10.0,
+                 min_std: float = 0.0):
+        """min_std floors the std used by normalize (columns that barely vary stay near 0
+        instead of blowing up a rare change to +-clip)."""
         super().__init__()
+        self.min_std = min_std
         self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
         self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
         self.register_buffer("count", torch.tensor(epsilon, dtype=torch.float64))
@@ -33,7 +37,7 @@ class RunningMeanStd(nn.Module):
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """(x - mean) / std, clipped to +-clip; same dtype as x."""
-        std = torch.sqrt(self.var + 1e-8).to(x.dtype)
+        std = torch.sqrt(self.var + 1e-8).clamp_min(self.min_std).to(x.dtype)
         return ((x - self.mean.to(x.dtype)) / std).clamp(-self.clip, self.clip)
 
 

@@ -116,6 +116,10 @@ class Agent(nn.Module):
         # have unit scale, so unnormalised the task signal is a small input. Buffers only, so
         # it is neither a VAE nor a policy parameter, and travels in the state_dict.
         self.belief_rms = RunningMeanStd((feat_dim,)) if cfg.ppo.norm_belief else None
+        # Running statistics of the states the VAE reads (cfg.vae.norm_obs); buffers, like
+        # belief_rms. The floor of 1 cm keeps near-constant columns (a resting object) near 0.
+        self.vae_obs_rms = (RunningMeanStd((obs_dim,), min_std=0.01) if cfg.vae.norm_obs
+                            else None)
 
     # ------------------------------------------------------------------ belief
     @property
@@ -137,6 +141,15 @@ class Agent(nn.Module):
         if self.belief_rms is not None:
             self.belief_rms.update(feats)
 
+    @torch.no_grad()
+    def update_vae_obs_stats(self, obs: Tensor) -> None:
+        """Fold raw states (..., obs_dim) into vae_obs_rms (no-op when vae.norm_obs is off)."""
+        if self.vae_obs_rms is not None:
+            self.vae_obs_rms.update(obs)
+
+    def _vae_obs(self, obs: Tensor) -> Tensor:
+        return self.vae_obs_rms.normalize(obs) if self.vae_obs_rms is not None else obs
+
     def _policy_feat(self, feat: Tensor) -> Tensor:
         # detach: policy gradients never reach the encoder.
         feat = feat.detach()
@@ -152,7 +165,7 @@ class Agent(nn.Module):
         """Belief after one transition. next_obs (B, obs_dim) raw, action (B, act_dim) as sent to
         the env, reward (B, 1) raw, hidden (B, H) -> (feat (B, F), hidden (B, H)). Never reset
         hidden at a rollout boundary; only at the start of a meta-episode (use prior)."""
-        hidden = self.encoder.step(next_obs, action, reward, hidden)
+        hidden = self.encoder.step(self._vae_obs(next_obs), action, reward, hidden)
         return self.encoder.features(self.encoder.posterior(hidden)), hidden
 
     def encode_sequence(self, next_obs: Tensor, actions: Tensor, rewards: Tensor,
@@ -161,7 +174,7 @@ class Agent(nn.Module):
         (T, B, act_dim), rewards (T, B, 1); hidden (B, H) or None (start of a meta-episode)
         -> (feat (T + 1, B, F), hiddens (T + 1, B, H)); row 0 is the belief before the first
         transition. feat[..., :latent_dim] is the posterior mean of z."""
-        hs = self.encoder.sequence(next_obs, actions, rewards, hidden)
+        hs = self.encoder.sequence(self._vae_obs(next_obs), actions, rewards, hidden)
         return self.encoder.features(self.encoder.posterior(hs)), hs
 
     # ------------------------------------------------------------------ policy
@@ -242,7 +255,8 @@ class Agent(nn.Module):
         n_steps = batch.actions.shape[0]
         device = batch.actions.device
         enc = self.encoder
-        hs = enc.sequence(batch.next_obs, batch.actions, batch.rewards)          # (T+1, B, H)
+        prev_in, next_in = self._vae_obs(batch.prev_obs), self._vae_obs(batch.next_obs)
+        hs = enc.sequence(next_in, batch.actions, batch.rewards)                 # (T+1, B, H)
         n_lat = min(vae_cfg.elbo_timesteps, n_steps + 1)
         t_idx = torch.randperm(n_steps + 1, device=device)[:n_lat].sort().values
         post = enc.posterior(hs[t_idx])                                          # (M, B, ...)
@@ -257,12 +271,12 @@ class Agent(nn.Module):
         n_dec = min(vae_cfg.decode_timesteps, n_steps)
         d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
         if self.reward_from_next_state:
-            r_hat = self.reward_decoder.decode_pairs(z, batch.next_obs, None, d_idx)
+            r_hat = self.reward_decoder.decode_pairs(z, next_in, None, d_idx)
         else:
-            r_hat = self.reward_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
+            r_hat = self.reward_decoder.decode_pairs(z, prev_in, batch.actions, d_idx)
         reward_loss = (r_hat - batch.rewards[d_idx]).pow(2).mean()
         if self.state_decoder is not None:
-            s_hat = self.state_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
+            s_hat = self.state_decoder.decode_pairs(z, prev_in, batch.actions, d_idx)
             state_loss = (s_hat - batch.next_obs[d_idx]).pow(2).sum(-1).mean()
         else:
             state_loss = hs.new_zeros(())
