@@ -207,13 +207,25 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
     _charts_drawn(page)
     _no_exception(page)
     _shot(page, "training_finished")
-    # The finished run is in the picker now.
-    # While the sidebar reruns with the new option list, the stale picker can still be in the
-    # page next to the new one: wait until one is left.
+    # The finished run is in the picker now. While the sidebar reruns with the new option list,
+    # a stale picker (without the run) can still be in the page, or be the one that opens: open
+    # it, filter by typing as a user would (the dropdown renders only its first few options),
+    # and look again after a rerun if the run is not listed yet.
     picker = page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']")
-    sync_api.expect(picker).to_have_count(1, timeout=30_000)
-    picker.click()
-    page.get_by_role("option", name="runs/browser-smoke").wait_for()
+    option = page.get_by_role("option", name="runs/browser-smoke")
+    deadline = time.monotonic() + 120
+    while True:
+        sync_api.expect(picker).to_have_count(1, timeout=30_000)
+        picker.click()
+        page.keyboard.type("browser-smoke")
+        try:
+            option.wait_for(timeout=5_000)
+            break
+        except sync_api.TimeoutError:
+            page.keyboard.press("Escape")
+            if time.monotonic() > deadline:
+                raise
+            page.wait_for_timeout(2_000)
     page.keyboard.press("Escape")
 
 
