@@ -178,8 +178,8 @@ class VAEConfig:
     running statistics kept in the agent and updated after each iteration (ours; off = raw
     states, as VariBAD). Raw, the hand moves a few cm in inputs of scale ~1, so the first layers
     need large weights before the reward fit can resolve the goal; standardised, the offline fit
-    of benchmarks/vae_fit.py reaches a given reward error in fewer updates (docs/benchmarks.md).
-    The reconstruction targets stay raw."""
+    of benchmarks/vae_fit.py reaches a given reward error in fewer updates, but online on ML1
+    reach it did not raise success (docs/benchmarks.md). The reconstruction targets stay raw."""
 
 
 @dataclass(frozen=True)
