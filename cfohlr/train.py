@@ -99,10 +99,7 @@ class Trainer:
         self.benchmark = benchmark or load_benchmark(cfg.env)
         self.instr, instr_dim = embed_instructions(cfg, self.benchmark)
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
-        self.sampler = sampler or Sampler(n_envs=cfg.env.n_envs, n_workers=cfg.env.n_workers,
-                                          horizon=cfg.env.horizon, n_roll=cfg.env.n_roll, seed=cfg.seed,
-                                          hide_objects=cfg.env.hide_objects,
-                                          goal_observable=cfg.env.goal_observable)
+        self.sampler = sampler or Sampler.from_config(cfg.env, cfg.seed)
         self.agent, self.obs_rms, self.reward_scaler = ckpt_io.build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
