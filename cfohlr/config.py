@@ -190,6 +190,12 @@ class TrainConfig:
     """Environment steps to train for."""
     checkpoint_every: int = 10
     """Save a checkpoint every N iterations (and always at the end or on SIGINT/SIGTERM)."""
+    freeze_encoder_at: int | None = None
+    """Env steps after which the task encoder and its decoders stop training (their VAE input
+    statistics too) while PPO goes on; None: they train throughout (VariBAD). A policy reads the
+    belief through the encoder's current code, which moves with every VAE update; freezing it
+    late lets the policy learn against a fixed code (ours; a schedule, so it may change on
+    --resume; docs/benchmarks.md has what it did on ML1 reach)."""
     torch_threads: int = 1
     """Torch threads in the main process while stepping; 1 keeps the cores for the env workers."""
     update_threads: int = 0

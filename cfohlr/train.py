@@ -170,8 +170,12 @@ class Trainer:
         task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
         self.vae_buffer.add(storage.prev_obs, storage.env_actions, storage.rewards, storage.next_obs,
                             storage.rollout_done, category, task_id)
+        encoder_frozen = (cfg.train.freeze_encoder_at is not None
+                          and self.state.env_steps >= cfg.train.freeze_encoder_at)
+        # Frozen, the losses are still measured (one batch, no step) so the curves go on.
         vae_metrics = vae_update(self.agent, self.vae_opt, self.vae_buffer, cfg.vae, cfg.use_hlc,
-                                 generator=self.generator, device=self.device)
+                                 generator=self.generator, device=self.device,
+                                 train=not encoder_frozen)
 
         rewards = storage.rewards
         info_gain = None
@@ -200,7 +204,8 @@ class Trainer:
             # After the update: the policy acted on the old statistics during this iteration.
             self.obs_rms.update(storage.prev_obs)
         self.agent.update_belief_stats(storage.feats)  # likewise after the update
-        self.agent.update_vae_obs_stats(storage.next_obs)  # the encoder read these raw
+        if not encoder_frozen:
+            self.agent.update_vae_obs_stats(storage.next_obs)  # the encoder read these raw
 
         elapsed = time.perf_counter() - t0
         self.state.iteration += 1

@@ -111,3 +111,33 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
             assert abs(float(x[key]) - float(y[key])) <= 1e-3 * (1 + abs(float(x[key]))), (x, y, key)
     resumed_at = saved["iteration"]
     assert a[resumed_at]["return_r1"] == b[resumed_at]["return_r1"]  # first resumed collection
+
+
+def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):
+    """train.freeze_encoder_at: after it, encoder, decoders and their input statistics keep
+    their values while the policy still changes; the VAE losses are still logged (measured on a
+    batch, no step). On --resume the schedule may be set, like every train.* field."""
+    import torch
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, vae=dataclasses.replace(base.vae, norm_obs=True),
+                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    Trainer(cfg, tmp_path / "run", quiet=True).run()
+    before = ckpt_io.load(tmp_path / "run")
+    resumed = dataclasses.replace(cfg, train=TrainConfig(total_env_steps=3 * base.steps_per_iter,
+                                                         freeze_encoder_at=base.steps_per_iter))
+    Trainer(resumed, tmp_path / "run", resume=True, quiet=True).run()
+    after = ckpt_io.load(tmp_path / "run")
+    assert after.meta["env_steps"] == 3 * base.steps_per_iter
+    sa, sb = before.agent.state_dict(), after.agent.state_dict()
+    vae_names = {n for n, p in before.agent.named_parameters()
+                 if any(p is q for q in before.agent.vae_parameters())}
+    assert vae_names
+    for name in vae_names:
+        assert torch.equal(sa[name], sb[name]), name
+    assert torch.equal(before.agent.vae_obs_rms.mean, after.agent.vae_obs_rms.mean)
+    policy_names = {n for n, p in before.agent.named_parameters()
+                    if any(p is q for q in before.agent.policy_parameters())}
+    assert any(not torch.equal(sa[n], sb[n]) for n in policy_names)
+    progress = rows(tmp_path / "run" / "progress.csv")
+    assert len(progress) == 3 and all(float(r["vae/total"]) > 0 for r in progress)

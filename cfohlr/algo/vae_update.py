@@ -65,15 +65,19 @@ class VAEBuffer:
 
 def vae_update(agent: nn.Module, optimizer: torch.optim.Optimizer, buffer: VAEBuffer,
                cfg: VAEConfig, use_hlc: bool, generator: torch.Generator | None = None,
-               device: str | torch.device = "cpu") -> dict[str, float]:
-    """cfg.updates_per_iter gradient steps on batches of the buffer; mean of the metrics."""
+               device: str | torch.device = "cpu", train: bool = True) -> dict[str, float]:
+    """cfg.updates_per_iter gradient steps on batches of the buffer; mean of the metrics.
+    train=False: the metrics of one batch, no step (a frozen encoder)."""
     sums: dict[str, float] = {}
-    for _ in range(cfg.updates_per_iter):
+    n = cfg.updates_per_iter if train else 1
+    for _ in range(n):
         batch = buffer.sample(cfg.batch_meta_episodes, generator=generator, device=device)
-        loss, metrics = agent.vae_loss(batch, cfg, use_hlc)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        with torch.set_grad_enabled(train):
+            loss, metrics = agent.vae_loss(batch, cfg, use_hlc)
+        if train:
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
         for k, v in metrics.items():
             sums[k] = sums.get(k, 0.0) + float(v)
-    return {f"vae/{k}": v / cfg.updates_per_iter for k, v in sums.items()}
+    return {f"vae/{k}": v / n for k, v in sums.items()}
