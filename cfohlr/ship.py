@@ -191,6 +191,9 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
     wall_text = (f"{_duration(float(wall))} (time spent in training iterations, summed over "
                  "resumed sessions)" if wall is not None else "not recorded")
     env_steps = int(meta.get("env_steps", 0))
+    freeze = cfg.train.freeze_encoder_at
+    frozen = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
+              "after" if freeze is not None and freeze < env_steps else "")
     settings = report["settings"]
     splits = ", ".join(settings["splits"])
     lines = [
@@ -202,7 +205,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"| benchmark | {_benchmark_label(ck)}: H = {cfg.env.horizon} steps per rollout, "
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
-        f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations) |",
+        f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){frozen} |",
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -86,6 +86,16 @@ def test_card_numbers_equal_eval_json(shipped: Path) -> None:
     assert "hundreds of millions" in card and "not a paper-level result" in card
 
 
+def test_card_says_when_the_encoder_was_frozen(shipped: Path) -> None:
+    ck = ckpt_io.load(shipped)
+    rep = read_eval(shipped)
+    kw = {"name": "x", "machine": "m", "eval_command": "c"}
+    assert "frozen" not in ship.write_card(ck, rep, shipped, **kw)
+    cfg = dataclasses.replace(ck.cfg, train=dataclasses.replace(ck.cfg.train, freeze_encoder_at=40))
+    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
+    assert "task encoder frozen from 40 env steps on" in card
+
+
 def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:
     card = (shipped / "card.md").read_text()
     rep = read_eval(shipped)
