@@ -321,6 +321,13 @@ def test_default_checkpoint_is_the_best_shipped_one(shipped: Path, tmp_path: Pat
     roots = (shipped_root, runs)
     found = checkpoints.find_checkpoints(roots)
     assert checkpoints.default_checkpoint(found, roots) == high.resolve()
+    oracle = fake_copy(shipped, shipped_root / "oracle", "varibad", 0, 0.95)
+    config = json.loads((oracle / "config.json").read_text())
+    config["env"]["goal_observable"] = True  # the goal shown: not a measure of task inference
+    (oracle / "config.json").write_text(json.dumps(config))
+    found = checkpoints.find_checkpoints(roots)
+    assert checkpoints.is_oracle(oracle) and not checkpoints.is_oracle(high)
+    assert checkpoints.default_checkpoint(found, roots) == high.resolve()
     rep = read_eval(high)
     rep["checkpoint"]["env_steps"] = 1  # eval.json of older weights: not trusted
     write_eval(high / "eval.json", rep)

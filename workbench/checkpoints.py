@@ -3,7 +3,9 @@
 Where the picker looks: $CFOHLR_CHECKPOINT_ROOTS (folders separated by os.pathsep), else the
 shipped `checkpoints/` and the trained `runs/` of the repository. New runs go to $CFOHLR_RUNS_DIR,
 else `runs/` of the repository. The picker opens on the shipped checkpoint (under a root named
-`checkpoints`) with the best test rollout-2 success in its eval.json, else on the newest.
+`checkpoints`) with the best test rollout-2 success in its eval.json, else on the newest. An
+oracle checkpoint (trained and evaluated with the goal in the observation) is never the default:
+its success does not measure task inference, so it is not comparable with the others.
 """
 
 from __future__ import annotations
@@ -87,6 +89,17 @@ def r2_test_success(path: Path) -> float | None:
     return float(success[1])
 
 
+def is_oracle(path: Path) -> bool:
+    """True when the checkpoint's config.json shows the goal in the observation."""
+    import json
+
+    try:
+        env = json.loads((ckpt_io.resolve(path) / "config.json").read_text()).get("env", {})
+    except (OSError, ValueError, AttributeError, ckpt_io.CheckpointError):
+        return False
+    return bool(isinstance(env, dict) and env.get("goal_observable"))
+
+
 def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
     """The roots holding shipped checkpoints: those named `checkpoints` (the repository's
     checkpoints/ by default)."""
@@ -96,9 +109,10 @@ def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
 def default_checkpoint(found: list[Path], roots: tuple[Path, ...] | None = None) -> Path | None:
     """The checkpoint the picker opens on: among `found` those under a shipped root, the one with
     the highest test rollout-2 success in its eval.json; None (keep the newest-first default)
-    when none has one or the best is tied."""
+    when none has one or the best is tied. Oracle checkpoints (is_oracle) are left out."""
     shipped = [r.resolve() for r in shipped_roots(roots) if r.is_dir()]
-    candidates = [p for p in found if any(p.resolve().is_relative_to(r) for r in shipped)]
+    candidates = [p for p in found if any(p.resolve().is_relative_to(r) for r in shipped)
+                  and not is_oracle(p)]
     return best_by_score({p: r2_test_success(p) for p in candidates})
 
 
