@@ -386,6 +386,10 @@ def honest_reading(groups: Sequence[Group]) -> list[str]:
         groups = [g for g in groups if split in g.summary["splits"]]
         if not groups:
             return out
+    if any(m.env.get("goal_observable") for g in groups for m in g.members):
+        out.append("The goal is in the observation here (an oracle): nothing has to be inferred, "
+                   "so these numbers measure the learner (PPO, the policy network, the reward "
+                   "scale), not task inference, and are no target for the goal-hidden runs.")
     steps = sorted({s for g in groups for s in g.env_steps})
     seeds = {g.variant: len(g.members) for g in groups}
     seed_text = ", ".join(f"{v} {n}" for v, n in seeds.items())

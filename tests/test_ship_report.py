@@ -241,6 +241,21 @@ def test_report_says_when_nothing_succeeds(shipped: Path, tmp_path: Path) -> Non
     assert "Highest test rollout-2" not in text
 
 
+def test_report_keeps_an_oracle_apart_and_says_what_it_measures(shipped: Path, tmp_path: Path) -> None:
+    base = tmp_path / "checkpoints"
+    fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
+    oracle = fake_copy(shipped, base / "v0-oracle", "varibad", 0, 0.9)
+    config = json.loads((oracle / "config.json").read_text())
+    config["env"]["goal_observable"] = True
+    (oracle / "config.json").write_text(json.dumps(config))
+    text, _ = report.build_report(base, tmp_path / "results.md")
+    plain, shown = text.split("goal in the observation (oracle", 1)
+    assert "an oracle): nothing has to be inferred" not in plain
+    assert "an oracle): nothing has to be inferred" in shown
+    assert "| varibad | 1 | test | 10.0 | 20.0 | 20.0 |" in plain  # not pooled with the oracle
+    assert "| varibad | 1 | test | 45.0 | 90.0 | 90.0 |" in shown
+
+
 def test_report_overlapping_intervals_are_not_called_a_difference(shipped: Path, tmp_path: Path) -> None:
     base = tmp_path / "checkpoints"
     fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
