@@ -195,6 +195,7 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("env", "goal_observable"): False,  # before it, every run was goal-hidden
     ("model", "reward_decoder_input"): "transition",  # before it, the decoder read (s_t, a_t)
     ("vae", "norm_obs"): False,  # before it, the VAE read raw states
+    ("model", "policy_belief"): "posterior",  # before it, the policy read the posterior only
     ("train", "freeze_encoder_at"): None,  # before it, the encoder trained throughout
 }
 

@@ -82,6 +82,12 @@ class ModelConfig:
     """What the reward decoder reads besides z: "transition" = (s_t, a_t) (ours, the first
     version), "next_state" = s_{t+1} only (VariBAD's default: input_prev_state and input_action
     off), which leaves it the reward's function of where the hand ended up, not the dynamics."""
+    policy_belief: Literal["posterior", "posterior+gru"] = "posterior"
+    """What the policy and critic read of the belief: "posterior" = the posterior's moments
+    (VariBAD, the paper's z_t), "posterior+gru" = those and the encoder's GRU state (H values,
+    detached, so still no policy gradient into the encoder). On ML1 reach the varibad GRU state
+    reads out the hidden goal about twice as well as its 5-d posterior (benchmarks/belief_probe.py,
+    docs/benchmarks.md): the KL term squeezes the posterior toward the prior."""
     decode_state: bool = True
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4

@@ -18,8 +18,9 @@ from cfohlr.config import preset
 SIZES = {"obs_dim": 39, "act_dim": 4, "instr_dim": 8, "n_components": 3}
 
 
-def make(variant: str = "cfohlr"):
+def make(variant: str = "cfohlr", policy_belief: str = "posterior"):
     cfg = dataclasses.replace(preset("smoke"), variant=variant)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, policy_belief=policy_belief))
     # The belief and VAE-state normalisers on, so that their statistics make the round trip too.
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=True),
                               vae=dataclasses.replace(cfg.vae, norm_obs=True))
@@ -46,9 +47,11 @@ def actions_of(agent, obs_rms, cfg, instr_dim):
     return a, v
 
 
-@pytest.mark.parametrize("variant", ["cfohlr", "varibad", "no_c2f"])
-def test_save_load_gives_identical_actions(tmp_path, variant):
-    cfg, meta, agent, obs_rms, scaler = make(variant)
+@pytest.mark.parametrize("variant, policy_belief", [
+    ("cfohlr", "posterior"), ("varibad", "posterior"), ("no_c2f", "posterior"),
+    ("varibad", "posterior+gru")])
+def test_save_load_gives_identical_actions(tmp_path, variant, policy_belief):
+    cfg, meta, agent, obs_rms, scaler = make(variant, policy_belief)
     ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg == cfg and ck.meta["env_steps"] == 960

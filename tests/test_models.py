@@ -194,6 +194,43 @@ def test_reward_decoder_on_the_next_state_reads_s_next_only() -> None:
     assert float(on_next) != pytest.approx(float(on_prev), rel=1e-3)
 
 
+@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
+def test_policy_can_read_the_gru_state_too(variant: str) -> None:
+    """model.policy_belief = "posterior+gru": the belief features are [posterior moments, GRU
+    state] (the posterior mean still first), the policy's action depends on the GRU part, and
+    no policy gradient reaches the encoder."""
+    base = small_cfg(variant)
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
+                                                              policy_belief="posterior+gru"))
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
+    plain = make_agent(variant)
+    H = cfg.model.gru_hidden
+    assert agent.latent_feat_dim == plain.latent_feat_dim + H
+    batch = make_batch(t=6)
+    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
+    torch.testing.assert_close(feat[..., -H:], hs)
+    torch.testing.assert_close(feat[..., : plain.latent_feat_dim],
+                               agent.encoder.features(agent.encoder.posterior(hs)))
+    step_feat, _ = agent.encoder_step(batch.next_obs[0], batch.actions[0], batch.rewards[0],
+                                      agent.prior(4)[1])
+    torch.testing.assert_close(step_feat, feat[1])
+    with torch.no_grad():  # cfohlr's hypernetwork starts independent of the belief
+        for p in agent.policy_parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    obs, instr = torch.randn(4, OBS), torch.randn(4, INSTR)
+    f = feat[3].detach().clone()
+    a0, _, _ = agent.act(obs, f, instr, deterministic=True)
+    f2 = f.clone()
+    f2[:, -H:] += 0.5
+    a1, _, _ = agent.act(obs, f2, instr, deterministic=True)
+    assert not torch.allclose(a0, a1)
+    agent.zero_grad()
+    a, _, _ = agent.act(obs, feat[3], instr, deterministic=True)
+    a.sum().backward()
+    assert all(p.grad is None for p in agent.vae_parameters())
+
+
 # ---------------------------------------------------------------- KL terms
 
 

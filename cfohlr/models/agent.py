@@ -98,7 +98,8 @@ class Agent(nn.Module):
                               if m.decode_state else None)
 
         # Policy and critic.
-        feat_dim = self.encoder.feat_dim
+        self.policy_reads_gru = m.policy_belief == "posterior+gru"
+        feat_dim = self.encoder.feat_dim + (m.gru_hidden if self.policy_reads_gru else 0)
         self.experts: SkillExperts | None = None
         self.gate: InstructionGate | None = None
         self.hypernet: HyperHead | None = None
@@ -124,8 +125,14 @@ class Agent(nn.Module):
     # ------------------------------------------------------------------ belief
     @property
     def latent_feat_dim(self) -> int:
-        """F: 2 * latent_dim (+ n_components when n_components > 1); layout in task_encoder."""
-        return self.encoder.feat_dim
+        """F: 2 * latent_dim (+ n_components when n_components > 1; layout in task_encoder), then
+        the GRU state (gru_hidden) when model.policy_belief = "posterior+gru"."""
+        return self.encoder.feat_dim + (self.encoder.gru.hidden_size if self.policy_reads_gru else 0)
+
+    def _features(self, hidden: Tensor) -> Tensor:
+        """Belief features (..., F) of GRU states (..., H)."""
+        feat = self.encoder.features(self.encoder.posterior(hidden))
+        return torch.cat([feat, hidden], dim=-1) if self.policy_reads_gru else feat
 
     def belief_change(self, feat_before: Tensor, feat_after: Tensor) -> Tensor:
         """KL(b_after || b_before) in nats between the Gaussian beliefs N(m, exp(log v)) that two
@@ -158,7 +165,7 @@ class Agent(nn.Module):
     def prior(self, batch: int) -> tuple[Tensor, Tensor]:
         """Belief before any transition: (feat (B, F), hidden (B, gru_hidden) zeros)."""
         hidden = self.encoder.initial_hidden(batch)
-        return self.encoder.features(self.encoder.posterior(hidden)), hidden
+        return self._features(hidden), hidden
 
     def encoder_step(self, next_obs: Tensor, action: Tensor, reward: Tensor, hidden: Tensor
                      ) -> tuple[Tensor, Tensor]:
@@ -166,7 +173,7 @@ class Agent(nn.Module):
         the env, reward (B, 1) raw, hidden (B, H) -> (feat (B, F), hidden (B, H)). Never reset
         hidden at a rollout boundary; only at the start of a meta-episode (use prior)."""
         hidden = self.encoder.step(self._vae_obs(next_obs), action, reward, hidden)
-        return self.encoder.features(self.encoder.posterior(hidden)), hidden
+        return self._features(hidden), hidden
 
     def encode_sequence(self, next_obs: Tensor, actions: Tensor, rewards: Tensor,
                         hidden: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -175,7 +182,7 @@ class Agent(nn.Module):
         -> (feat (T + 1, B, F), hiddens (T + 1, B, H)); row 0 is the belief before the first
         transition. feat[..., :latent_dim] is the posterior mean of z."""
         hs = self.encoder.sequence(self._vae_obs(next_obs), actions, rewards, hidden)
-        return self.encoder.features(self.encoder.posterior(hs)), hs
+        return self._features(hs), hs
 
     # ------------------------------------------------------------------ policy
     def gate_weights(self, instr: Tensor) -> Tensor | None:
