@@ -197,6 +197,7 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("vae", "norm_obs"): False,  # before it, the VAE read raw states
     ("model", "policy_belief"): "posterior",  # before it, the policy read the posterior only
     ("train", "freeze_encoder_at"): None,  # before it, the encoder trained throughout
+    ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
 }
 
 

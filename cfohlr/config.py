@@ -112,6 +112,10 @@ class PPOConfig:
 
     lr: float = 7e-4
     """Adam learning rate (SDVT ML10: 7e-4)."""
+    anneal_lr: bool = False
+    """Decay the learning rate linearly from lr to 0 over train.total_env_steps, set at the start
+    of each iteration from the env steps done (CleanRL's default; ours: off, SDVT keeps it
+    constant). The schedule follows train.total_env_steps, so changing that on --resume bends it."""
     clip: float = 0.1
     """Ratio clip epsilon (SDVT: 0.1)."""
     epochs: int = 5

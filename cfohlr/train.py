@@ -155,6 +155,14 @@ class Trainer:
         self._last_feat = feat.cpu()
         return storage, instr.cpu()
 
+    def ppo_lr(self) -> float:
+        """The PPO learning rate for the iteration that starts at self.state.env_steps."""
+        cfg = self.cfg
+        if not cfg.ppo.anneal_lr:
+            return cfg.ppo.lr
+        frac_left = 1.0 - self.state.env_steps / max(cfg.train.total_env_steps, 1)
+        return cfg.ppo.lr * max(frac_left, 0.0)
+
     # ---------------------------------------------------------------- one iteration
     def iteration(self) -> dict[str, float]:
         cfg = self.cfg
@@ -176,6 +184,10 @@ class Trainer:
         vae_metrics = vae_update(self.agent, self.vae_opt, self.vae_buffer, cfg.vae, cfg.use_hlc,
                                  generator=self.generator, device=self.device,
                                  train=not encoder_frozen)
+
+        lr = self.ppo_lr()
+        for group in self.ppo_opt.param_groups:
+            group["lr"] = lr
 
         rewards = storage.rewards
         info_gain = None
@@ -222,6 +234,7 @@ class Trainer:
             row[f"success_r{r + 1}"] = float(succ[r].mean())
         row["success_max"] = float(succ.amax(0).mean())
         row |= {f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics
+        row["ppo/lr"] = lr
         row["action_std"] = float(self.agent.log_std.detach().exp().mean())
         if info_gain is not None:
             row["info_gain"] = float(info_gain.sum(0).mean())  # nats per meta-episode

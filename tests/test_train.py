@@ -141,3 +141,22 @@ def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):
     assert any(not torch.equal(sa[n], sb[n]) for n in policy_names)
     progress = rows(tmp_path / "run" / "progress.csv")
     assert len(progress) == 3 and all(float(r["vae/total"]) > 0 for r in progress)
+
+
+def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
+    """ppo.anneal_lr: each iteration's rate is lr * (1 - env steps done / total), logged as
+    ppo/lr, and the optimiser uses it; without the option the rate stays lr."""
+    base = preset("smoke")
+    n_iter = 3
+    total = n_iter * base.steps_per_iter
+    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, anneal_lr=True),
+                              train=TrainConfig(total_env_steps=total, checkpoint_every=1))
+    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+    trainer.run()
+    progress = rows(tmp_path / "run" / "progress.csv")
+    expected = [base.ppo.lr * (1 - i * base.steps_per_iter / total) for i in range(n_iter)]
+    assert [float(r["ppo/lr"]) for r in progress] == pytest.approx(expected)
+    assert trainer.ppo_opt.param_groups[0]["lr"] == pytest.approx(expected[-1])
+    flat = Trainer(dataclasses.replace(cfg, ppo=base.ppo), tmp_path / "flat", quiet=True)
+    flat.run()
+    assert {float(r["ppo/lr"]) for r in rows(tmp_path / "flat" / "progress.csv")} == {base.ppo.lr}
