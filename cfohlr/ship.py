@@ -194,6 +194,9 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
     freeze = cfg.train.freeze_encoder_at
     frozen = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
               "after" if freeze is not None and freeze < env_steps else "")
+    if cfg.ppo.anneal_lr:
+        frozen += (f"; PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0 over "
+                   f"{cfg.train.total_env_steps:,} env steps")
     settings = report["settings"]
     splits = ", ".join(settings["splits"])
     lines = [
