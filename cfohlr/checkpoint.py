@@ -190,6 +190,7 @@ def _read_json(file: Path) -> dict[str, Any]:
 # Options added after checkpoints were shipped, with the value that reproduces those checkpoints
 # (the dataclass default is what new runs get).
 _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
+    ("ppo", "info_gain_coef"): 0.0,  # before it, no belief-change bonus
     ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
     ("env", "hide_objects"): False,  # before it, every observation had its objects
     ("env", "goal_observable"): False,  # before it, every run was goal-hidden

@@ -67,6 +67,8 @@ class Shipped:
     progress: dict[str, np.ndarray] | None
     """progress.csv columns (rows,), if present."""
     has_card: bool
+    config: dict[str, Any] = field(default_factory=dict)
+    """config.json, whole (its sections as dicts)."""
 
     @property
     def variant(self) -> str:
@@ -157,14 +159,15 @@ def scan(root: str | Path) -> tuple[list[Shipped], list[tuple[str, str]]]:
         except EvaluationError as e:
             skipped.append((name, str(e).replace(str(folder), name)))
             continue
-        env = _read_json(folder / "config.json").get("env", {})
+        config = ckpt_io.upgrade_config(_read_json(folder / "config.json"))
+        env = config.get("env", {})
         latents = _read_json(folder / LATENT_FILE) if (folder / LATENT_FILE).exists() else None
         try:
             progress = read_progress(folder / "progress.csv")
         except (FileNotFoundError, ValueError):
             progress = None
         found.append(Shipped(name, folder, meta, env, report, latents, progress,
-                             (folder / CARD_FILE).exists()))
+                             (folder / CARD_FILE).exists(), config))
     return found, skipped
 
 
@@ -375,6 +378,27 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
     return a.low <= b.high and b.low <= a.high
 
 
+# Config fields that say how a run was launched, not what it learned from.
+_NOT_A_SETTING = {"variant", "seed", "device", "train.checkpoint_every", "train.torch_threads",
+                  "train.update_threads", "env.n_workers"}
+
+
+def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
+    """Config fields ("section.name") whose values differ between the checkpoints of `groups`,
+    each mapped to {checkpoint name: value}; launch details (_NOT_A_SETTING) left out."""
+    flat: dict[str, dict[str, Any]] = {}
+    for g in groups:
+        for m in g.members:
+            for key, value in m.config.items():
+                items = value.items() if isinstance(value, dict) else [(None, value)]
+                for name, v in items:
+                    full = key if name is None else f"{key}.{name}"
+                    flat.setdefault(full, {})[m.name] = v
+    n = sum(len(g.members) for g in groups)
+    return {k: v for k, v in flat.items() if k not in _NOT_A_SETTING
+            and (len(v) < n or len({json.dumps(x, sort_keys=True) for x in v.values()}) > 1)}
+
+
 def honest_reading(groups: Sequence[Group]) -> list[str]:
     """Bullet sentences about one benchmark's groups, each computed from their numbers."""
     split = _headline_split(groups)
@@ -390,6 +414,12 @@ def honest_reading(groups: Sequence[Group]) -> list[str]:
         out.append("The goal is in the observation here (an oracle): nothing has to be inferred, "
                    "so these numbers measure the learner (PPO, the policy network, the reward "
                    "scale), not task inference, and are no target for the goal-hidden runs.")
+    differ = setting_differences(groups)
+    if differ:
+        listed = "; ".join(f"{k} ({', '.join(f'{n}: {json.dumps(v)}' for n, v in sorted(by.items()))})"
+                           for k, by in sorted(differ.items()))
+        out.append(f"The checkpoints here were not all trained with the same settings, so their "
+                   f"differences are not the variants' alone: {listed}.")
     steps = sorted({s for g in groups for s in g.env_steps})
     seeds = {g.variant: len(g.members) for g in groups}
     seed_text = ", ".join(f"{v} {n}" for v, n in seeds.items())

@@ -260,6 +260,23 @@ def test_report_keeps_an_oracle_apart_and_says_what_it_measures(shipped: Path, t
     assert "| varibad | 1 | test | 45.0 | 90.0 | 90.0 |" in shown
 
 
+def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tmp_path: Path) -> None:
+    base = tmp_path / "checkpoints"
+    fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
+    fake_copy(shipped, base / "c0", "cfohlr", 0, 0.3)
+    text, _ = report.build_report(base, tmp_path / "results.md")
+    assert "not all trained with the same settings" not in text
+    changed = base / "c0" / "config.json"
+    config = json.loads(changed.read_text())
+    config["ppo"]["anneal_lr"] = True
+    config["train"]["update_threads"] = 7  # how it was launched: not a setting
+    changed.write_text(json.dumps(config))
+    text, _ = report.build_report(base, tmp_path / "results.md")
+    assert ("not all trained with the same settings, so their differences are not the variants' "
+            "alone: ppo.anneal_lr (c0: true, v0: false).") in text
+    assert "update_threads" not in text
+
+
 def test_report_overlapping_intervals_are_not_called_a_difference(shipped: Path, tmp_path: Path) -> None:
     base = tmp_path / "checkpoints"
     fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
