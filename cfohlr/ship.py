@@ -192,11 +192,11 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
                  "resumed sessions)" if wall is not None else "not recorded")
     env_steps = int(meta.get("env_steps", 0))
     freeze = cfg.train.freeze_encoder_at
-    frozen = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
-              "after" if freeze is not None and freeze < env_steps else "")
+    schedule = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
+                "after" if freeze is not None and freeze < env_steps else "")
     if cfg.ppo.anneal_lr:
-        frozen += (f"; PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0 over "
-                   f"{cfg.train.total_env_steps:,} env steps")
+        schedule += (f"; PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0 over "
+                     f"{cfg.train.total_env_steps:,} env steps")
     settings = report["settings"]
     splits = ", ".join(settings["splits"])
     lines = [
@@ -208,7 +208,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"| benchmark | {_benchmark_label(ck)}: H = {cfg.env.horizon} steps per rollout, "
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
-        f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){frozen} |",
+        f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -181,7 +181,8 @@ def test_reward_decoder_on_the_next_state_reads_s_next_only() -> None:
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
     dec = agent.reward_decoder
-    assert dec.action_embed is None and dec.first.in_features == cfg.model.latent_dim + cfg.model.state_embed_dim
+    assert dec.action_embed is None
+    assert dec.first.in_features == cfg.model.latent_dim + cfg.model.state_embed_dim
     with torch.no_grad():
         dec.first.weight[:, : cfg.model.latent_dim] = 0.0
     batch = make_batch(t=9)
