@@ -199,6 +199,7 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("model", "policy_belief"): "posterior",  # before it, the policy read the posterior only
     ("train", "freeze_encoder_at"): None,  # before it, the encoder trained throughout
     ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
+    ("vae", "task_loss_coef"): 0.0,  # before it, no task decoder
 }
 
 

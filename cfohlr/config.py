@@ -162,6 +162,12 @@ class VAEConfig:
     """Weight of the state reconstruction (VariBAD: 1)."""
     reward_loss_coef: float = 1.0
     """Weight of the reward reconstruction (VariBAD: 1)."""
+    task_loss_coef: float = 0.0
+    """Weight of a task decoder p(goal | z): an MLP from the sampled z_t to the task's hidden goal
+    position (standardised over the train goals; squared error summed over x, y, z), VariBAD's
+    `decode_task` option. It supervises the encoder with the goal during training only; the
+    policy never sees the goal and evaluation runs without it (ours; 0 = off, the paper's
+    objective, which infers the goal from reward and state reconstruction alone)."""
     lambda_hcr: float = 0.1
     """Weight of the holistic (category-level) contrastive loss (paper: not given; ours)."""
     lambda_lcr: float = 0.1

@@ -209,6 +209,10 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
+        *([f"| goal supervision | the task encoder was also trained to decode each train task's "
+           f"hidden goal position from z (`vae.task_loss_coef` = {cfg.vae.task_loss_coef:g}, "
+           "VariBAD's decode_task); the policy never saw the goal, and evaluation ran without it |"]
+          if cfg.vae.task_loss_coef > 0 else []),
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -27,6 +27,7 @@ from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import Config, to_dict
 from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
+from cfohlr.tasks.goals import task_goals
 
 CHECKPOINT_DIR = "checkpoint"
 
@@ -102,6 +103,13 @@ class Trainer:
         self.sampler = sampler or Sampler.from_config(cfg.env, cfg.seed)
         self.agent, self.obs_rms, self.reward_scaler = ckpt_io.build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
+        # The hidden goals, only as targets of the task decoder (vae.task_loss_coef).
+        self.goal_of: dict[str, torch.Tensor] = {}
+        if cfg.vae.task_loss_coef > 0:
+            goals = torch.from_numpy(task_goals(self.benchmark.train_tasks))
+            self.goal_of = {t.task_id: g for t, g in zip(self.benchmark.train_tasks, goals,
+                                                         strict=True)}
+            self.agent.set_goal_stats(goals)
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
                       "instr_dim": instr_dim, "n_components": self.n_components}
         self.ppo_opt = torch.optim.Adam(self.agent.policy_parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -176,8 +184,10 @@ class Trainer:
 
         category = torch.tensor([t.category_index for t in tasks])
         task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
+        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks]) if self.goal_of
+                     else None)
         self.vae_buffer.add(storage.prev_obs, storage.env_actions, storage.rewards, storage.next_obs,
-                            storage.rollout_done, category, task_id)
+                            storage.rollout_done, category, task_id, task_goal)
         encoder_frozen = (cfg.train.freeze_encoder_at is not None
                           and self.state.env_steps >= cfg.train.freeze_encoder_at)
         # Frozen, the losses are still measured (one batch, no step) so the curves go on.

@@ -569,3 +569,94 @@ def test_agent_on_cuda() -> None:
     assert action.device.type == "cuda"
     loss, _ = agent.vae_loss(make_batch().to("cuda"), cfg.vae, True)
     loss.backward()
+
+
+# ---------------------------------------------------------------- task decoder (vae.task_loss_coef)
+
+
+def _with_goals(batch: VAEBatch, seed: int = 7) -> VAEBatch:
+    g = torch.Generator().manual_seed(seed)
+    goals = torch.tensor([0.0, 0.85, 0.15]) + 0.05 * torch.randn(batch.category.shape[0], 3,
+                                                                  generator=g)
+    return dataclasses.replace(batch, task_goal=goals)
+
+
+def test_task_decoder_is_built_last_and_only_when_asked() -> None:
+    """Off by default; on, it adds the decoder and its goal statistics and leaves every other
+    weight as a seed gives it without the decoder."""
+    plain, decoded = make_agent(seed=4), make_agent(seed=4, task_loss_coef=1.0)
+    assert plain.task_decoder is None and decoded.task_decoder is not None
+    sp, sd = plain.state_dict(), decoded.state_dict()
+    extra = set(sd) - set(sp)
+    assert extra and all(k.startswith("task_decoder.") or k in ("goal_mean", "goal_std")
+                         for k in extra)
+    assert all(torch.equal(sp[k], sd[k]) for k in sp)
+    assert {id(p) for p in decoded.task_decoder.parameters()} <= {id(p) for p in
+                                                                   decoded.vae_parameters()}
+    with pytest.raises(ValueError, match="no task decoder"):
+        plain.set_goal_stats(torch.zeros(4, 3))
+
+
+def test_task_loss_matches_a_hand_computation() -> None:
+    coef = 2.0
+    cfg = small_cfg("varibad", task_loss_coef=coef, elbo_timesteps=100)
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 1)
+    batch = _with_goals(make_batch(t=6))
+    agent.set_goal_stats(batch.task_goal)
+    drawn = []
+    sample = agent.encoder.sample
+    agent.encoder.sample = lambda post: drawn.append(sample(post)) or drawn[-1]
+    loss, metrics = agent.vae_loss(batch, cfg.vae, False)
+    (z,) = drawn                                                   # (M, B, L)
+    with torch.no_grad():
+        mean = batch.task_goal.mean(0)
+        std = batch.task_goal.std(0, correction=0)
+        pred = agent.task_decoder(z)                               # standardised goals
+        by_hand = sum(float((pred[m, b] - (batch.task_goal[b] - mean) / std).pow(2).sum())
+                      for m in range(z.shape[0]) for b in range(z.shape[1])) / (z.shape[0] * z.shape[1])
+        error = (pred * std + mean - batch.task_goal).norm(dim=-1).mean()
+    assert metrics["task_loss"] == pytest.approx(by_hand, rel=1e-5)
+    assert metrics["task_error_m"] == pytest.approx(float(error), rel=1e-5)
+    rest = (metrics["reward_loss"] + metrics["state_loss"]
+            + cfg.vae.kl_weight * (metrics["kl_z"] + metrics["kl_y"]))
+    assert float(loss.detach()) == pytest.approx(rest + coef * by_hand, rel=1e-5)
+
+
+def test_task_decoder_needs_the_goals_and_learns_them() -> None:
+    cfg = small_cfg("varibad", task_loss_coef=1.0, elbo_timesteps=100)
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 1)
+    with pytest.raises(ValueError, match="task_goal"):
+        agent.vae_loss(make_batch(t=6), cfg.vae, False)
+    batch = _with_goals(make_batch(t=6))
+    agent.set_goal_stats(batch.task_goal)
+    opt = torch.optim.Adam(agent.vae_parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss, metrics = agent.vae_loss(batch, cfg.vae, False)
+        first = first if first is not None else metrics["task_loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    # The four episodes differ, so the encoder can tell their goals apart.
+    assert metrics["task_loss"] < 0.5 * first
+
+
+def test_vae_buffer_keeps_the_goals_through_sampling_and_resume_state() -> None:
+    from cfohlr.algo.vae_update import VAEBuffer
+
+    batch = _with_goals(make_batch(t=5))
+    buf = VAEBuffer(10)
+    buf.add(batch.prev_obs, batch.actions, batch.rewards[..., 0], batch.next_obs,
+            batch.rollout_done, batch.category, batch.task_id, batch.task_goal)
+    restored = VAEBuffer(10)
+    restored.load_state_tensors(buf.state_tensors())
+    for b in (buf, restored):
+        out = b.sample(4, generator=torch.Generator().manual_seed(0))
+        order = [int(i) for i in out.task_id]
+        torch.testing.assert_close(out.task_goal, batch.task_goal[order])
+    plain = VAEBuffer(10)
+    plain.add(batch.prev_obs, batch.actions, batch.rewards[..., 0], batch.next_obs,
+              batch.rollout_done, batch.category, batch.task_id)
+    assert plain.sample(4).task_goal is None

@@ -86,7 +86,7 @@ def test_card_numbers_equal_eval_json(shipped: Path) -> None:
     assert "hundreds of millions" in card and "not a paper-level result" in card
 
 
-def test_card_says_when_the_encoder_was_frozen_or_the_lr_annealed(shipped: Path) -> None:
+def test_card_says_when_the_encoder_was_frozen_the_lr_annealed_or_goals_decoded(shipped: Path) -> None:
     ck = ckpt_io.load(shipped)
     rep = read_eval(shipped)
     kw = {"name": "x", "machine": "m", "eval_command": "c"}
@@ -98,6 +98,10 @@ def test_card_says_when_the_encoder_was_frozen_or_the_lr_annealed(shipped: Path)
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, anneal_lr=True))
     card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
     assert f"PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0" in card
+    assert "goal supervision" not in card
+    cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, task_loss_coef=0.5))
+    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
+    assert "| goal supervision | " in card and "`vae.task_loss_coef` = 0.5" in card
 
 
 def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from metaworld.env_dict import ML10_V3, ML45_V3
 
 from cfohlr.config import EnvConfig
-from cfohlr.tasks import ALL_CLASSES, load_benchmark, load_benchmark_by_name, load_instructions
+from cfohlr.tasks import (
+    ALL_CLASSES,
+    TaskSpec,
+    load_benchmark,
+    load_benchmark_by_name,
+    load_instructions,
+)
 from cfohlr.tasks import benchmarks as benchmarks_mod
 
 
@@ -128,3 +135,26 @@ def test_instruction_override_errors(tmp_path):
         load_instructions(empty)
     with pytest.raises(FileNotFoundError):
         load_instructions(tmp_path / "missing.toml")
+
+
+def test_task_goals_are_the_hidden_goal_positions():
+    """For reach, Meta-World's task vector is (object xyz, goal xyz): the goal read from the env
+    after reset is its last three values, and it is the spot the goal-observable obs shows."""
+    import pickle
+
+    from cfohlr.tasks.goals import task_goals
+
+    bm = load_benchmark_by_name("smoke")
+    goals = task_goals(bm.train_tasks)
+    assert goals.shape == (len(bm.train_tasks), 3) and goals.dtype == np.float32
+    for spec, goal in zip(bm.train_tasks, goals, strict=True):
+        np.testing.assert_allclose(goal, pickle.loads(spec.task.data)["rand_vec"][3:], atol=1e-6)
+    assert len({tuple(g) for g in goals}) == len(goals)
+
+
+def test_task_goals_refuse_a_task_without_metaworld_data():
+    from cfohlr.tasks.goals import task_goals
+
+    fake = TaskSpec("goal-bandit", 0, 0, "train", "move to the hidden goal", None)
+    with pytest.raises(ValueError, match="task_loss_coef"):
+        task_goals([fake])

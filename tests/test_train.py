@@ -160,3 +160,30 @@ def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
     flat = Trainer(dataclasses.replace(cfg, ppo=base.ppo), tmp_path / "flat", quiet=True)
     flat.run()
     assert {float(r["ppo/lr"]) for r in rows(tmp_path / "flat" / "progress.csv")} == {base.ppo.lr}
+
+
+def test_task_decoder_trains_on_the_hidden_goals_and_round_trips(tmp_path):
+    """vae.task_loss_coef: the trainer standardises by the train goals, hands each meta-episode's
+    goal to the VAE buffer, logs the task loss and the decoded-goal error in metres, and the
+    checkpoint keeps the goal statistics; --resume goes on from them."""
+    import torch
+
+    from cfohlr.tasks.goals import task_goals
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, vae=dataclasses.replace(base.vae, task_loss_coef=1.0),
+                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+    goals = torch.from_numpy(task_goals(trainer.benchmark.train_tasks))
+    trainer.run()
+    ep = trainer.vae_buffer.episodes[0]
+    assert any(torch.equal(ep["task_goal"], g) for g in goals)
+    ck = ckpt_io.load(tmp_path / "run")
+    torch.testing.assert_close(ck.agent.goal_mean, goals.mean(0))
+    torch.testing.assert_close(ck.agent.goal_std, goals.std(0, correction=0).clamp_min(0.01))
+    longer = dataclasses.replace(cfg, train=TrainConfig(total_env_steps=2 * base.steps_per_iter))
+    Trainer(longer, tmp_path / "run", resume=True, quiet=True).run()
+    progress = rows(tmp_path / "run" / "progress.csv")
+    assert len(progress) == 2
+    for r in progress:
+        assert float(r["vae/task_loss"]) > 0 and 0 < float(r["vae/task_error_m"]) < 1.0

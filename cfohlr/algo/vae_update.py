@@ -25,15 +25,18 @@ class VAEBuffer:
 
     def add(self, prev_obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
             next_obs: torch.Tensor, rollout_done: torch.Tensor, category: torch.Tensor,
-            task_id: torch.Tensor) -> None:
-        """Add B meta-episodes: sequences (T, B, ...), labels (B,)."""
+            task_id: torch.Tensor, task_goal: torch.Tensor | None = None) -> None:
+        """Add B meta-episodes: sequences (T, B, ...), labels (B,), goals (B, 3) or None."""
         for b in range(prev_obs.shape[1]):
-            self.episodes.append({
+            episode = {
                 "prev_obs": prev_obs[:, b].clone(), "actions": actions[:, b].clone(),
                 "rewards": rewards[:, b].reshape(-1, 1).clone(), "next_obs": next_obs[:, b].clone(),
                 "rollout_done": rollout_done[:, b].clone(),
                 "category": category[b].clone(), "task_id": task_id[b].clone(),
-            })
+            }
+            if task_goal is not None:
+                episode["task_goal"] = task_goal[b].clone()
+            self.episodes.append(episode)
         del self.episodes[: max(0, len(self.episodes) - self.capacity)]
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
@@ -60,7 +63,8 @@ class VAEBuffer:
         return VAEBatch(prev_obs=stack("prev_obs", 1), actions=stack("actions", 1),
                         rewards=stack("rewards", 1), next_obs=stack("next_obs", 1),
                         rollout_done=stack("rollout_done", 1), category=stack("category", 0),
-                        task_id=stack("task_id", 0))
+                        task_id=stack("task_id", 0),
+                        task_goal=stack("task_goal", 0) if "task_goal" in eps[0] else None)
 
 
 def vae_update(agent: nn.Module, optimizer: torch.optim.Optimizer, buffer: VAEBuffer,

@@ -28,11 +28,12 @@ from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, categori
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
 from cfohlr.models.task_encoder import TaskEncoder
+from cfohlr.tasks.goals import GOAL_DIM
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 # Parts that belong to the VAE (trained by vae_loss only); everything else is trained by PPO.
-_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder")
+_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder", "task_decoder")
 _POLICY_PARTS = ("experts", "gate", "hypernet", "policy_mlp", "critic", "log_std")
 
 
@@ -43,7 +44,8 @@ class VAEBatch:
     prev_obs (T, B, obs_dim): the raw obs acted on at t; actions (T, B, act_dim) as sent to the
     env; rewards (T, B, 1) raw; next_obs (T, B, obs_dim) raw, what step t produced (before any
     reset at a rollout end); rollout_done (T, B) bool; category (B,) long; task_id (B,) long,
-    distinct per task.
+    distinct per task; task_goal (B, 3) the hidden goal position in metres, or None (needed only
+    by the task decoder, vae.task_loss_coef > 0).
     """
 
     prev_obs: Tensor
@@ -53,10 +55,12 @@ class VAEBatch:
     rollout_done: Tensor
     category: Tensor
     task_id: Tensor
+    task_goal: Tensor | None = None
 
     def to(self, device: torch.device | str) -> VAEBatch:
         """A copy with every tensor on `device`."""
-        return VAEBatch(**{f.name: getattr(self, f.name).to(device)
+        return VAEBatch(**{f.name: None if getattr(self, f.name) is None
+                           else getattr(self, f.name).to(device)
                            for f in dataclasses.fields(self)})
 
 
@@ -121,6 +125,14 @@ class Agent(nn.Module):
         # belief_rms. The floor of 1 cm keeps near-constant columns (a resting object) near 0.
         self.vae_obs_rms = (RunningMeanStd((obs_dim,), min_std=0.01) if cfg.vae.norm_obs
                             else None)
+        # The task decoder p(goal | z) (vae.task_loss_coef) is built last, so that every other
+        # weight is the same with and without it for a seed. goal_mean / goal_std standardise its
+        # targets (set from the train goals by the trainer; buffers, saved with the weights).
+        self.task_decoder = (MLP(m.latent_dim, m.decoder_hidden, GOAL_DIM, activation="relu")
+                             if cfg.vae.task_loss_coef > 0 else None)
+        if self.task_decoder is not None:
+            self.register_buffer("goal_mean", torch.zeros(GOAL_DIM))
+            self.register_buffer("goal_std", torch.ones(GOAL_DIM))
 
     # ------------------------------------------------------------------ belief
     @property
@@ -153,6 +165,15 @@ class Agent(nn.Module):
         """Fold raw states (..., obs_dim) into vae_obs_rms (no-op when vae.norm_obs is off)."""
         if self.vae_obs_rms is not None:
             self.vae_obs_rms.update(obs)
+
+    @torch.no_grad()
+    def set_goal_stats(self, goals: Tensor) -> None:
+        """Standardise the task decoder's targets by the train goals (N, 3) in metres: per-axis
+        mean and std (floored at 1 cm, so a fixed axis does not blow up)."""
+        if self.task_decoder is None:
+            raise ValueError("this agent has no task decoder (vae.task_loss_coef is 0)")
+        self.goal_mean.copy_(goals.mean(0))
+        self.goal_std.copy_(goals.std(0, correction=0).clamp_min(0.01))
 
     def _vae_obs(self, obs: Tensor) -> Tensor:
         return self.vae_obs_rms.normalize(obs) if self.vae_obs_rms is not None else obs
@@ -251,11 +272,15 @@ class Agent(nn.Module):
         q(z | h_t)) D = min(decode_timesteps, T) transitions of the whole meta-episode, past and
         future, are decoded. Terms (means over latents, transitions and meta-episodes):
             reward_loss = (r - r_hat)^2,  state_loss = ||s' - s'_hat||^2 (sum over obs dims),
+            task_loss = ||g_std - g_std_hat(z_t)||^2 (sum over x, y, z of the standardised
+            goal; only with a task decoder, which also reports task_error_m, the mean
+            distance in metres between decoded and true goal),
             kl_z = sum_k q(y=k|h) KL(q(z|h,k) || p(z|k)),  kl_y = KL(q(y|h) || Uniform(K)),
             hcr, lcr on posterior means at the sampled steps t >= 1 (the prior belief at t = 0 is
             the same for every task).
         loss = reward_loss_coef * reward_loss + state_loss_coef * state_loss
-               + kl_weight * (kl_z + kl_y) [+ lambda_hcr * hcr + lambda_lcr * lcr if use_hlc].
+               + kl_weight * (kl_z + kl_y) [+ lambda_hcr * hcr + lambda_lcr * lcr if use_hlc]
+               [+ task_loss_coef * task_loss with a task decoder].
         hcr and lcr are always reported (without gradient when use_hlc is False) so the
         ablations can be compared on them. Returns (loss, metrics of floats).
         """
@@ -306,7 +331,18 @@ class Agent(nn.Module):
             loss = loss + vae_cfg.lambda_hcr * hcr + vae_cfg.lambda_lcr * lcr
 
         metrics = {"reward_loss": reward_loss, "state_loss": state_loss, "kl_z": kl_z,
-                   "kl_y": kl_y, "hcr": hcr, "lcr": lcr, "total": loss}
+                   "kl_y": kl_y, "hcr": hcr, "lcr": lcr}
+        if self.task_decoder is not None:
+            if batch.task_goal is None:
+                raise ValueError("vae.task_loss_coef > 0: the VAE batch needs task_goal (B, 3)")
+            g_hat = self.task_decoder(z)                                         # (M, B, 3)
+            task_loss = (g_hat - (batch.task_goal - self.goal_mean) / self.goal_std
+                         ).pow(2).sum(-1).mean()
+            loss = loss + vae_cfg.task_loss_coef * task_loss
+            metrics["task_loss"] = task_loss
+            metrics["task_error_m"] = (g_hat * self.goal_std + self.goal_mean
+                                       - batch.task_goal).norm(dim=-1).mean()
+        metrics["total"] = loss
         return loss, {k: float(v.detach()) for k, v in metrics.items()}
 
     # ------------------------------------------------------------------ parameters
