@@ -150,9 +150,12 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s"
 
 
-def benchmark_label(env: dict[str, Any], meta: dict[str, Any]) -> str:
+def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
+                    vae: dict[str, Any] | None = None) -> str:
     """"ml10", "ml1 (reach-v3)", plus what differs from Meta-World's observation, from a
-    checkpoint's config.json "env" section and meta.json (what card and report group by)."""
+    checkpoint's config.json "env" section and meta.json (what card and report group by), and
+    whether the encoder was trained with the hidden goal as a target (config.json's "vae"
+    section: such runs are never pooled with the paper-objective seeds either)."""
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
@@ -160,13 +163,16 @@ def benchmark_label(env: dict[str, Any], meta: dict[str, Any]) -> str:
         bench += ", goal in the observation (oracle, nothing to infer)"
     if env.get("hide_objects"):
         bench += ", object positions hidden from the observation"
+    if vae and vae.get("task_loss_coef", 0.0) > 0:
+        bench += ", encoder trained with the goal as a target (training only)"
     return bench
 
 
 def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
     from cfohlr.config import to_dict
 
-    return benchmark_label(to_dict(ck.cfg)["env"], ck.meta)
+    cfg = to_dict(ck.cfg)
+    return benchmark_label(cfg["env"], ck.meta, cfg["vae"])
 
 
 def _last_progress(folder: Path) -> dict[str, str]:

@@ -406,3 +406,6 @@ def test_benchmark_label_names_observation_changes() -> None:
     oracle = benchmark_label(env | {"goal_observable": True}, {})
     assert len({hidden, oracle, "ml1 (reach-v3)"}) == 3
     assert "oracle" in oracle and "hidden" in hidden
+    supervised = benchmark_label(env, {}, {"task_loss_coef": 1.0})
+    assert "goal as a target" in supervised
+    assert benchmark_label(env, {}, {"task_loss_coef": 0.0}) == "ml1 (reach-v3)"
