@@ -295,20 +295,26 @@ def test_hlc_switch_adds_weighted_contrastive_terms() -> None:
     assert float((loss_on - loss_off).detach()) == pytest.approx(extra, rel=1e-4, abs=1e-6)
 
 
+def fit_vae(agent: Agent, batch: VAEBatch, vae_cfg, steps: int, metric: str
+            ) -> tuple[float, float]:
+    """Adam (3e-3) on one batch: (first, last) value of a vae_loss metric."""
+    opt = torch.optim.Adam(agent.vae_parameters(), lr=3e-3)
+    first = None
+    for _ in range(steps):
+        loss, metrics = agent.vae_loss(batch, vae_cfg, False)
+        first = first if first is not None else metrics[metric]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return first, metrics[metric]
+
+
 def test_vae_loss_decreases_with_training() -> None:
     cfg = small_cfg("varibad", elbo_timesteps=100, decode_timesteps=100)
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
-    batch = make_batch(t=8)
-    opt = torch.optim.Adam(agent.vae_parameters(), lr=3e-3)
-    first = None
-    for _ in range(40):
-        loss, metrics = agent.vae_loss(batch, cfg.vae, False)
-        first = first if first is not None else metrics["reward_loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert metrics["reward_loss"] < 0.5 * first
+    first, last = fit_vae(agent, make_batch(t=8), cfg.vae, 40, "reward_loss")
+    assert last < 0.5 * first
 
 
 # ---------------------------------------------------------------- contrastive losses
@@ -631,16 +637,9 @@ def test_task_decoder_needs_the_goals_and_learns_them() -> None:
         agent.vae_loss(make_batch(t=6), cfg.vae, False)
     batch = _with_goals(make_batch(t=6))
     agent.set_goal_stats(batch.task_goal)
-    opt = torch.optim.Adam(agent.vae_parameters(), lr=3e-3)
-    first = None
-    for _ in range(150):
-        loss, metrics = agent.vae_loss(batch, cfg.vae, False)
-        first = first if first is not None else metrics["task_loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    first, last = fit_vae(agent, batch, cfg.vae, 150, "task_loss")
     # The four episodes differ, so the encoder can tell their goals apart.
-    assert metrics["task_loss"] < 0.5 * first
+    assert last < 0.5 * first
 
 
 def test_vae_buffer_keeps_the_goals_through_sampling_and_resume_state() -> None:
