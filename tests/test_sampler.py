@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
+import time
 import warnings
 
 import numpy as np
@@ -204,6 +205,20 @@ def test_parent_with_torch_threads(mix):
             assert res[-1].meta_done.all()
     finally:
         torch.set_num_threads(threads)
+
+
+def test_workers_leave_sigint_and_sigterm_to_the_trainer(mix):
+    """A signal sent to the whole process group (Ctrl-C, `kill -- -PGID`) must not kill the
+    workers under a trainer that is about to finish its iteration and save."""
+    with Sampler(4, 2, 50, 2) as s:
+        s.set_tasks(mix)
+        s.reset()
+        for pid in s.worker_pids():
+            os.kill(pid, signal.SIGTERM)
+            os.kill(pid, signal.SIGINT)
+        time.sleep(0.5)
+        for _ in range(3):
+            assert s.step(np.zeros((4, 4))).next_obs.shape == (4, s.obs_dim)
 
 
 @pytest.mark.parametrize("mid_step", [False, True])

@@ -212,7 +212,12 @@ def _worker_main(conn, parent_end, raw: dict, n_envs: int, lo: int, hi: int, see
                  goal_observable: bool) -> None:
     if parent_end is not None:
         parent_end.close()  # 'fork': drop the inherited parent end, so EOF reaches us
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle
+    # Ctrl-C (SIGINT to the terminal's process group) and a SIGTERM sent to the whole group
+    # (`kill -- -PGID`, batch schedulers) are the trainer's to handle: it finishes the iteration
+    # on these workers, saves and closes them. A worker still ends when the trainer goes (EOF on
+    # its pipe) or is SIGKILLed.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     _limit_threads()
     buf = _Buffers(raw, n_envs)
     sl = slice(lo, hi)
