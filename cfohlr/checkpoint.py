@@ -200,6 +200,8 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("train", "freeze_encoder_at"): None,  # before it, the encoder trained throughout
     ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
     ("vae", "task_loss_coef"): 0.0,  # before it, no task decoder
+    ("train", "anneal_action_std_from"): None,  # before it, the action std was learned throughout
+    ("train", "final_action_std"): 0.1,  # (only read when the ceiling is on)
 }
 
 

@@ -212,6 +212,17 @@ class TrainConfig:
     belief through the encoder's current code, which moves with every VAE update; freezing it
     late lets the policy learn against a fixed code (ours; a schedule, so it may change on
     --resume; docs/benchmarks.md has what it did on ML1 reach)."""
+    anneal_action_std_from: int | None = None
+    """Env steps after which a ceiling on the policy's action std (each action dimension) falls,
+    linearly in log space, from exp(model.init_log_std) to train.final_action_std at
+    train.total_env_steps; before each iteration's rollouts the learned log std is clipped to it.
+    None: no ceiling, the std is learned throughout. PPO trains the policy it samples from, so
+    with the usual std (~0.8 of an action range of 2 on ML1 reach) the sampled policy finds the
+    goal partly by noise while the mean action, which evaluation runs, is never itself what was
+    trained; shrinking the noise late makes the two one policy (ours; a schedule, so it may
+    change on --resume; docs/benchmarks.md has what it did on ML1 reach)."""
+    final_action_std: float = 0.1
+    """Action std the ceiling of train.anneal_action_std_from reaches at train.total_env_steps (ours)."""
     torch_threads: int = 1
     """Torch threads in the main process while stepping; 1 keeps the cores for the env workers."""
     update_threads: int = 0

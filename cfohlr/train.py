@@ -95,6 +95,9 @@ class Trainer:
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise SystemExit("--device cuda was given but CUDA is not available on this machine")
+        if cfg.train.anneal_action_std_from is not None and not cfg.train.final_action_std > 0:
+            raise SystemExit(f"--train.final-action-std must be > 0 (got {cfg.train.final_action_std}); "
+                             "it is the action std the ceiling reaches at the end of training")
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         self.benchmark = benchmark or load_benchmark(cfg.env)
@@ -171,11 +174,27 @@ class Trainer:
         frac_left = 1.0 - self.state.env_steps / max(cfg.train.total_env_steps, 1)
         return cfg.ppo.lr * max(frac_left, 0.0)
 
+    def action_log_std_ceiling(self) -> float | None:
+        """Ceiling on the policy's log std for the iteration that starts at self.state.env_steps
+        (train.anneal_action_std_from); None when there is none yet."""
+        cfg = self.cfg
+        start, end = cfg.train.anneal_action_std_from, cfg.train.total_env_steps
+        if start is None or self.state.env_steps < start:
+            return None
+        frac = min((self.state.env_steps - start) / max(end - start, 1), 1.0)
+        hi, lo = cfg.model.init_log_std, math.log(cfg.train.final_action_std)
+        return hi + frac * (lo - hi)
+
     # ---------------------------------------------------------------- one iteration
     def iteration(self) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.perf_counter()
         tasks = self.task_sampler.sample()
+        ceiling = self.action_log_std_ceiling()
+        if ceiling is not None:
+            # A projection, not a loss: the rollouts below and PPO's old log-probs use the clipped std.
+            with torch.no_grad():
+                self.agent.log_std.clamp_(max=ceiling)
         torch.set_num_threads(cfg.train.torch_threads)
         storage, instr = self.collect(tasks)
         t_collect = time.perf_counter() - t0

@@ -143,6 +143,48 @@ def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):
     assert len(progress) == 3 and all(float(r["vae/total"]) > 0 for r in progress)
 
 
+def test_action_std_ceiling_falls_log_linearly_and_the_rollouts_use_it(tmp_path):
+    """train.anneal_action_std_from: from that env step the log std is clipped, before each
+    iteration's rollouts, to a ceiling going linearly from model.init_log_std to
+    log(train.final_action_std) at total_env_steps; before it (and without the option) no clip."""
+    import math
+
+    import torch
+
+    base = preset("smoke")
+    spi, total = base.steps_per_iter, 3 * base.steps_per_iter
+    cfg = dataclasses.replace(base, train=TrainConfig(total_env_steps=total, anneal_action_std_from=spi,
+                                                      final_action_std=0.2))
+    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+    seen: list[torch.Tensor] = []
+    collect = trainer.collect
+
+    def spy(tasks):
+        seen.append(trainer.agent.log_std.detach().clone())
+        return collect(tasks)
+
+    trainer.collect = spy
+    trainer.run()
+    lo = math.log(0.2)
+    expected = [None, 0.0, 0.5 * lo]  # iterations starting at 0, spi, 2 spi
+    assert len(seen) == 3
+    for log_std, ceiling in zip(seen, expected, strict=True):
+        if ceiling is None:
+            assert torch.allclose(log_std, torch.zeros_like(log_std))  # init, unclipped
+        else:
+            assert float(log_std.max()) <= ceiling + 1e-6
+    assert float(seen[2].max()) == pytest.approx(0.5 * lo, abs=1e-6)  # the learned std was above it
+    trainer.state.env_steps = total
+    assert trainer.action_log_std_ceiling() == pytest.approx(lo)
+    free = Trainer(dataclasses.replace(cfg, train=TrainConfig(total_env_steps=total)), tmp_path / "free",
+                   quiet=True)
+    free.state.env_steps = 2 * spi
+    assert free.action_log_std_ceiling() is None
+    with pytest.raises(SystemExit, match="final-action-std must be > 0"):
+        Trainer(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, final_action_std=0.0)),
+                tmp_path / "bad", quiet=True)
+
+
 def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
     """ppo.anneal_lr: each iteration's rate is lr * (1 - env steps done / total), logged as
     ppo/lr, and the optimiser uses it; without the option the rate stays lr."""
