@@ -226,6 +226,8 @@ class Trainer:
             with torch.no_grad():
                 info_gain = self.agent.belief_change(storage.feats, after)          # (T, B)
             rewards = rewards + cfg.ppo.info_gain_coef * info_gain
+        if cfg.ppo.success_bonus:
+            rewards = rewards + cfg.ppo.success_bonus * storage.successes
         if cfg.ppo.norm_reward:
             rewards = self.reward_scaler.scale_meta_episode(rewards)
         adv, returns = compute_gae(rewards, storage.values, self._last_value, cfg.ppo.gamma,

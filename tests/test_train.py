@@ -185,6 +185,40 @@ def test_action_std_ceiling_falls_log_linearly_and_the_rollouts_use_it(tmp_path)
                 tmp_path / "bad", quiet=True)
 
 
+def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch):
+    """ppo.success_bonus: GAE sees reward + bonus x success; the VAE buffer keeps the raw reward."""
+    import torch
+
+    import cfohlr.train as train_mod
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, success_bonus=5.0, norm_reward=False),
+                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+    collect, gae = trainer.collect, train_mod.compute_gae
+    seen: dict[str, torch.Tensor] = {}
+
+    def spy_collect(tasks):
+        storage, instr = collect(tasks)
+        storage.successes = (torch.rand(storage.successes.shape, generator=torch.Generator().manual_seed(0))
+                             < 0.5).float()  # the smoke task rarely succeeds: make half the steps count
+        seen["storage"] = storage
+        return storage, instr
+
+    def spy_gae(rewards, *args):
+        seen["rewards"] = rewards
+        return gae(rewards, *args)
+
+    trainer.collect = spy_collect
+    monkeypatch.setattr(train_mod, "compute_gae", spy_gae)
+    trainer.run()
+    st = seen["storage"]
+    assert st.successes.sum() > 0
+    assert torch.allclose(seen["rewards"], st.rewards + 5.0 * st.successes)
+    stored = trainer.vae_buffer.state_tensors()["rewards"]  # (B, T, 1): this iteration's episodes
+    assert torch.equal(stored.squeeze(-1).T, st.rewards)
+
+
 def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
     """ppo.anneal_lr: each iteration's rate is lr * (1 - env steps done / total), logged as
     ppo/lr, and the optimiser uses it; without the option the rate stays lr."""
