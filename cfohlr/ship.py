@@ -151,11 +151,12 @@ def _duration(seconds: float) -> str:
 
 
 def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
-                    vae: dict[str, Any] | None = None) -> str:
+                    vae: dict[str, Any] | None = None, ppo: dict[str, Any] | None = None) -> str:
     """"ml10", "ml1 (reach-v3)", plus what differs from Meta-World's observation, from a
     checkpoint's config.json "env" section and meta.json (what card and report group by), and
     whether the encoder was trained with the hidden goal as a target (config.json's "vae"
-    section: such runs are never pooled with the paper-objective seeds either)."""
+    section: such runs are never pooled with the paper-objective seeds either) or the policy with
+    a success bonus in its reward ("ppo" section)."""
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
@@ -165,6 +166,8 @@ def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
         bench += ", object positions hidden from the observation"
     if vae and vae.get("task_loss_coef", 0.0) > 0:
         bench += ", encoder trained with the goal as a target (training only)"
+    if ppo and ppo.get("success_bonus", 0.0) > 0:
+        bench += ", success bonus in the policy's training reward"
     return bench
 
 
@@ -172,7 +175,7 @@ def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
     from cfohlr.config import to_dict
 
     cfg = to_dict(ck.cfg)
-    return benchmark_label(cfg["env"], ck.meta, cfg["vae"])
+    return benchmark_label(cfg["env"], ck.meta, cfg["vae"], cfg["ppo"])
 
 
 def _last_progress(folder: Path) -> dict[str, str]:
@@ -200,6 +203,11 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
     freeze = cfg.train.freeze_encoder_at
     schedule = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
                 "after" if freeze is not None and freeze < env_steps else "")
+    std_from = cfg.train.anneal_action_std_from
+    if std_from is not None and std_from < env_steps:
+        schedule += (f"; action std capped from {std_from:,} env steps on by a ceiling falling "
+                     f"log-linearly to {cfg.train.final_action_std:g} at "
+                     f"{cfg.train.total_env_steps:,}")
     if cfg.ppo.anneal_lr:
         schedule += (f"; PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0 over "
                      f"{cfg.train.total_env_steps:,} env steps")
@@ -219,6 +227,9 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
            f"hidden goal position from z (`vae.task_loss_coef` = {cfg.vae.task_loss_coef:g}, "
            "VariBAD's decode_task); the policy never saw the goal, and evaluation ran without it |"]
           if cfg.vae.task_loss_coef > 0 else []),
+        *([f"| policy reward | Meta-World's reward + {cfg.ppo.success_bonus:g} per step at which the "
+           "env reported success (`ppo.success_bonus`), in training only; the VAE reconstructed "
+           "the raw reward, and the returns below are raw |"] if cfg.ppo.success_bonus > 0 else []),
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -86,7 +86,7 @@ def test_card_numbers_equal_eval_json(shipped: Path) -> None:
     assert "hundreds of millions" in card and "not a paper-level result" in card
 
 
-def test_card_says_when_the_encoder_was_frozen_the_lr_annealed_or_goals_decoded(shipped: Path) -> None:
+def test_card_names_schedules_goal_decoding_and_reward_changes(shipped: Path) -> None:
     ck = ckpt_io.load(shipped)
     rep = read_eval(shipped)
     kw = {"name": "x", "machine": "m", "eval_command": "c"}
@@ -102,6 +102,14 @@ def test_card_says_when_the_encoder_was_frozen_the_lr_annealed_or_goals_decoded(
     cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, task_loss_coef=0.5))
     card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
     assert "| goal supervision | " in card and "`vae.task_loss_coef` = 0.5" in card
+    assert "action std capped" not in card and "| policy reward |" not in card
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, success_bonus=10.0),
+                              train=dataclasses.replace(cfg.train, anneal_action_std_from=20,
+                                                        final_action_std=0.1))
+    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
+    assert "action std capped from 20 env steps on" in card and "to 0.1 at" in card
+    assert "| policy reward | Meta-World's reward + 10 per step" in card
+    assert "success bonus in the policy's training reward" in card  # in the title's benchmark label
 
 
 def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:
@@ -409,3 +417,6 @@ def test_benchmark_label_names_observation_changes() -> None:
     supervised = benchmark_label(env, {}, {"task_loss_coef": 1.0})
     assert "goal as a target" in supervised
     assert benchmark_label(env, {}, {"task_loss_coef": 0.0}) == "ml1 (reach-v3)"
+    bonus = benchmark_label(env, {}, {"task_loss_coef": 0.0}, {"success_bonus": 10.0})
+    assert "success bonus" in bonus
+    assert benchmark_label(env, {}, None, {"success_bonus": 0.0}) == "ml1 (reach-v3)"
