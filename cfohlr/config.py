@@ -141,9 +141,10 @@ class PPOConfig:
     success_bonus: float = 0.0
     """Reward bonus per step at which the env reports success, added to the raw reward the policy
     is trained on (not to what the VAE reconstructs, nor to logged returns). Meta-World's reach
-    reward is within 2-10% of its maximum 5-7 cm from the goal, where success (<= 5 cm) is not
+    reward is still ~92-100% of its maximum 5-7 cm from the goal, where success (<= 5 cm) is not
     reached, so the reward alone barely tells a policy parked there to go on; the bonus makes the
-    success region pay (ours; 0 = off, the paper's and Meta-World's reward)."""
+    success region pay (ours; 0 = off, the paper's and Meta-World's reward; on ML1 reach it did
+    not raise mean-action success, docs/benchmarks.md)."""
     norm_obs: bool = True
     """Running normalisation of observations fed to the policy (VariBAD: True)."""
     norm_belief: bool = False
