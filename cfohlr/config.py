@@ -82,12 +82,15 @@ class ModelConfig:
     """What the reward decoder reads besides z: "transition" = (s_t, a_t) (ours, the first
     version), "next_state" = s_{t+1} only (VariBAD's default: input_prev_state and input_action
     off), which leaves it the reward's function of where the hand ended up, not the dynamics."""
-    policy_belief: Literal["posterior", "posterior+gru"] = "posterior"
+    policy_belief: Literal["posterior", "posterior+gru", "posterior+goal"] = "posterior"
     """What the policy and critic read of the belief: "posterior" = the posterior's moments
     (VariBAD, the paper's z_t), "posterior+gru" = those and the encoder's GRU state (H values,
     detached, so still no policy gradient into the encoder). On ML1 reach the varibad GRU state
     reads out the hidden goal about twice as well as its 5-d posterior (benchmarks/belief_probe.py,
-    docs/benchmarks.md): the KL term squeezes the posterior toward the prior."""
+    docs/benchmarks.md): the KL term squeezes the posterior toward the prior.
+    "posterior+goal" = the moments and the task decoder's read-out of the posterior mean (the
+    belief's goal estimate, 3 values in train-goal standard units; VariBAD's
+    `pass_belief_to_policy`). Needs vae.task_loss_coef > 0; the true goal is never an input."""
     decode_state: bool = True
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4
@@ -173,7 +176,8 @@ class VAEConfig:
     """Weight of a task decoder p(goal | z): an MLP from the sampled z_t to the task's hidden goal
     position (standardised over the train goals; squared error summed over x, y, z), VariBAD's
     `decode_task` option. It supervises the encoder with the goal during training only; the
-    policy never sees the goal and evaluation runs without it (ours; 0 = off, the paper's
+    policy never sees the goal (with model.policy_belief = "posterior+goal" it sees the decoder's
+    estimate from the belief) and evaluation runs without it (ours; 0 = off, the paper's
     objective, which infers the goal from reward and state reconstruction alone)."""
     lambda_hcr: float = 0.1
     """Weight of the holistic (category-level) contrastive loss (paper: not given; ours)."""

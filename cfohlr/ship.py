@@ -151,12 +151,14 @@ def _duration(seconds: float) -> str:
 
 
 def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
-                    vae: dict[str, Any] | None = None, ppo: dict[str, Any] | None = None) -> str:
+                    vae: dict[str, Any] | None = None, ppo: dict[str, Any] | None = None,
+                    model: dict[str, Any] | None = None) -> str:
     """"ml10", "ml1 (reach-v3)", plus what differs from Meta-World's observation, from a
     checkpoint's config.json "env" section and meta.json (what card and report group by), and
     whether the encoder was trained with the hidden goal as a target (config.json's "vae"
     section: such runs are never pooled with the paper-objective seeds either) or the policy with
-    a success bonus in its reward ("ppo" section)."""
+    a success bonus in its reward ("ppo" section), and whether the policy read the task decoder's
+    goal estimate ("model" section)."""
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
@@ -168,6 +170,8 @@ def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
         bench += ", encoder trained with the goal as a target (training only)"
     if ppo and ppo.get("success_bonus", 0.0) > 0:
         bench += ", success bonus in the policy's training reward"
+    if model and model.get("policy_belief") == "posterior+goal":
+        bench += ", policy reads the decoded goal estimate"
     return bench
 
 
@@ -175,7 +179,7 @@ def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
     from cfohlr.config import to_dict
 
     cfg = to_dict(ck.cfg)
-    return benchmark_label(cfg["env"], ck.meta, cfg["vae"], cfg["ppo"])
+    return benchmark_label(cfg["env"], ck.meta, cfg["vae"], cfg["ppo"], cfg["model"])
 
 
 def _last_progress(folder: Path) -> dict[str, str]:
@@ -225,7 +229,10 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
         *([f"| goal supervision | the task encoder was also trained to decode each train task's "
            f"hidden goal position from z (`vae.task_loss_coef` = {cfg.vae.task_loss_coef:g}, "
-           "VariBAD's decode_task); the policy never saw the goal, and evaluation ran without it |"]
+           "VariBAD's decode_task); the policy never saw the goal"
+           + (", only the decoder's estimate of it from the belief (`model.policy_belief` = "
+              "\"posterior+goal\")" if cfg.model.policy_belief == "posterior+goal" else "")
+           + ", and evaluation ran without it |"]
           if cfg.vae.task_loss_coef > 0 else []),
         *([f"| policy reward | Meta-World's reward + {cfg.ppo.success_bonus:g} per step at which the "
            "env reported success (`ppo.success_bonus`), in training only; the VAE reconstructed "

@@ -24,6 +24,8 @@ def make(variant: str = "cfohlr", policy_belief: str = "posterior"):
     # The belief and VAE-state normalisers on, so that their statistics make the round trip too.
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=True),
                               vae=dataclasses.replace(cfg.vae, norm_obs=True))
+    if policy_belief == "posterior+goal":  # reads the task decoder
+        cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, task_loss_coef=1.0))
     torch.manual_seed(0)
     sizes = dict(SIZES, instr_dim=SIZES["instr_dim"] if cfg.use_language else 0,
                  n_components=cfg.n_components_for(SIZES["n_components"]))
@@ -49,7 +51,7 @@ def actions_of(agent, obs_rms, cfg, instr_dim):
 
 @pytest.mark.parametrize("variant, policy_belief", [
     ("cfohlr", "posterior"), ("varibad", "posterior"), ("no_c2f", "posterior"),
-    ("varibad", "posterior+gru")])
+    ("varibad", "posterior+gru"), ("cfohlr", "posterior+goal")])
 def test_save_load_gives_identical_actions(tmp_path, variant, policy_belief):
     cfg, meta, agent, obs_rms, scaler = make(variant, policy_belief)
     ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)

@@ -232,6 +232,50 @@ def test_policy_can_read_the_gru_state_too(variant: str) -> None:
     assert all(p.grad is None for p in agent.vae_parameters())
 
 
+@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
+def test_policy_can_read_the_decoded_goal(variant: str) -> None:
+    """model.policy_belief = "posterior+goal": the belief features are [posterior moments, task
+    decoder at the posterior mean] (standardised goal units), the action depends on that part,
+    and neither the policy loss nor the decoded goal sends gradient into the VAE."""
+    base = small_cfg(variant, task_loss_coef=1.0)
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
+                                                              policy_belief="posterior+goal"))
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
+    plain = make_agent(variant)
+    assert agent.latent_feat_dim == plain.latent_feat_dim + 3
+    batch = make_batch(t=6)
+    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
+    post = agent.encoder.posterior(hs)
+    torch.testing.assert_close(feat[..., : plain.latent_feat_dim], agent.encoder.features(post))
+    torch.testing.assert_close(feat[..., -3:], agent.task_decoder(agent.encoder.moments(post)[0]))
+    step_feat, _ = agent.encoder_step(batch.next_obs[0], batch.actions[0], batch.rewards[0],
+                                      agent.prior(4)[1])
+    torch.testing.assert_close(step_feat, feat[1])
+    with torch.no_grad():  # cfohlr's hypernetwork starts independent of the belief
+        for p in agent.policy_parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    obs, instr = torch.randn(4, OBS), torch.randn(4, INSTR)
+    f = feat[3].detach().clone()
+    a0, _, _ = agent.act(obs, f, instr, deterministic=True)
+    f2 = f.clone()
+    f2[:, -3:] += 0.5
+    a1, _, _ = agent.act(obs, f2, instr, deterministic=True)
+    assert not torch.allclose(a0, a1)
+    agent.zero_grad()
+    a, _, _ = agent.act(obs, feat[3], instr, deterministic=True)
+    a.sum().backward()
+    assert all(p.grad is None for p in agent.vae_parameters())
+
+
+def test_decoded_goal_belief_needs_a_task_decoder() -> None:
+    base = small_cfg("cfohlr")
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
+                                                              policy_belief="posterior+goal"))
+    with pytest.raises(ValueError, match="task-loss-coef"):
+        Agent(cfg, OBS, ACT, INSTR, 3)
+
+
 # ---------------------------------------------------------------- KL terms
 
 

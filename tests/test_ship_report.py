@@ -110,6 +110,12 @@ def test_card_names_schedules_goal_decoding_and_reward_changes(shipped: Path) ->
     assert "action std capped from 20 env steps on" in card and "to 0.1 at" in card
     assert "| policy reward | Meta-World's reward + 10 per step" in card
     assert "success bonus in the policy's training reward" in card  # in the title's benchmark label
+    assert "decoder's estimate" not in card
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
+                                                             policy_belief="posterior+goal"))
+    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
+    assert "only the decoder's estimate of it from the belief" in card
+    assert "policy reads the decoded goal estimate" in card
 
 
 def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:
@@ -420,3 +426,7 @@ def test_benchmark_label_names_observation_changes() -> None:
     bonus = benchmark_label(env, {}, {"task_loss_coef": 0.0}, {"success_bonus": 10.0})
     assert "success bonus" in bonus
     assert benchmark_label(env, {}, None, {"success_bonus": 0.0}) == "ml1 (reach-v3)"
+    reads_goal = benchmark_label(env, {}, {"task_loss_coef": 1.0}, None,
+                                 {"policy_belief": "posterior+goal"})
+    assert reads_goal.startswith(supervised) and "decoded goal" in reads_goal
+    assert benchmark_label(env, {}, None, None, {"policy_belief": "posterior"}) == "ml1 (reach-v3)"

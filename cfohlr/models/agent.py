@@ -103,7 +103,12 @@ class Agent(nn.Module):
 
         # Policy and critic.
         self.policy_reads_gru = m.policy_belief == "posterior+gru"
-        feat_dim = self.encoder.feat_dim + (m.gru_hidden if self.policy_reads_gru else 0)
+        self.policy_reads_goal = m.policy_belief == "posterior+goal"
+        if self.policy_reads_goal and not cfg.vae.task_loss_coef > 0:
+            raise ValueError('model.policy_belief "posterior+goal" reads the task decoder\'s goal '
+                             "estimate: set vae.task_loss_coef > 0 (e.g. --vae.task-loss-coef 1)")
+        feat_dim = (self.encoder.feat_dim + (m.gru_hidden if self.policy_reads_gru else 0)
+                    + (GOAL_DIM if self.policy_reads_goal else 0))
         self.experts: SkillExperts | None = None
         self.gate: InstructionGate | None = None
         self.hypernet: HyperHead | None = None
@@ -138,13 +143,23 @@ class Agent(nn.Module):
     @property
     def latent_feat_dim(self) -> int:
         """F: 2 * latent_dim (+ n_components when n_components > 1; layout in task_encoder), then
-        the GRU state (gru_hidden) when model.policy_belief = "posterior+gru"."""
-        return self.encoder.feat_dim + (self.encoder.gru.hidden_size if self.policy_reads_gru else 0)
+        the GRU state (gru_hidden) when model.policy_belief = "posterior+gru", or the decoded
+        goal (3, standardised by the train goals) when it is "posterior+goal"."""
+        return (self.encoder.feat_dim
+                + (self.encoder.gru.hidden_size if self.policy_reads_gru else 0)
+                + (GOAL_DIM if self.policy_reads_goal else 0))
 
     def _features(self, hidden: Tensor) -> Tensor:
         """Belief features (..., F) of GRU states (..., H)."""
-        feat = self.encoder.features(self.encoder.posterior(hidden))
-        return torch.cat([feat, hidden], dim=-1) if self.policy_reads_gru else feat
+        post = self.encoder.posterior(hidden)
+        feat = self.encoder.features(post)
+        if self.policy_reads_gru:
+            return torch.cat([feat, hidden], dim=-1)
+        if self.policy_reads_goal:
+            # The decoder's goal estimate at the posterior mean (it is trained on samples of
+            # q(z | h)); standardised units, as the decoder outputs them.
+            return torch.cat([feat, self.task_decoder(self.encoder.moments(post)[0])], dim=-1)
+        return feat
 
     def belief_change(self, feat_before: Tensor, feat_after: Tensor) -> Tensor:
         """KL(b_after || b_before) in nats between the Gaussian beliefs N(m, exp(log v)) that two
