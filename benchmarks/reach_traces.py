@@ -16,9 +16,9 @@ Runs one meta-episode per train goal (mean actions unless --stochastic) and prin
 - how much of the goal a linear read-out of the belief (posterior mean and log-variance) gives:
   leave-one-out least squares from the belief after 50 / 500 / 1000 steps to the goal, as a
   mean error in metres against always predicting the mean goal;
-- for an agent whose policy reads the task decoder's goal estimate (model.policy_belief =
-  "posterior+goal"), how far that estimate is from the goal at the same steps: what the policy
-  was told, against where it took the hand.
+- for an agent with a task decoder (vae.task_loss_coef > 0), how far the decoder's goal estimate
+  at the posterior mean is from the goal at the same steps (what a "posterior+goal" policy is
+  given), against where the policy took the hand.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import argparse
 import pickle
 
 import numpy as np
+import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.rollout import open_sampler, run_meta_episodes, select_tasks
@@ -108,10 +109,13 @@ def main() -> None:
         err = loo_linear_error(res.feats[:, t, :2 * L].astype(np.float64), goals)
         print(f"belief after {t:>4} steps: linear read-out of the goal, leave-one-out error "
               f"{err:.3f} m (predicting the mean goal: {base:.3f} m)")
-    if ck.agent.policy_reads_goal:
-        std, mean = ck.agent.goal_std.numpy(), ck.agent.goal_mean.numpy()
+    agent = ck.agent
+    if agent.task_decoder is not None:
         for t in (50, H, 2 * H):
-            d = np.linalg.norm(res.feats[:, t, -3:] * std + mean - goals, axis=-1)
+            with torch.no_grad():  # feats[..., :L] is the (moment-matched) posterior mean
+                g = agent.task_decoder(torch.as_tensor(res.feats[:, t, :L]).float())
+                g = (g * agent.goal_std + agent.goal_mean).numpy()
+            d = np.linalg.norm(g - goals, axis=-1)
             print(f"decoded goal after {t:>4} steps: error mean {d.mean():.3f} m  median "
                   f"{np.median(d):.3f} m  <= 5 cm {np.mean(d <= 0.05):.0%}")
 
