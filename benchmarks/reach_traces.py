@@ -17,8 +17,8 @@ Runs one meta-episode per train goal (mean actions unless --stochastic) and prin
   leave-one-out least squares from the belief after 50 / 500 / 1000 steps to the goal, as a
   mean error in metres against always predicting the mean goal;
 - for an agent with a task decoder (vae.task_loss_coef > 0), how far the decoder's goal estimate
-  at the posterior mean is from the goal at the same steps (what a "posterior+goal" policy is
-  given), against where the policy took the hand.
+  at the posterior mean is from the goal after 1 / 50 / 500 / 1000 steps (what a
+  "posterior+goal" policy is given), against where the policy took the hand.
 """
 
 from __future__ import annotations
@@ -111,7 +111,9 @@ def main() -> None:
               f"{err:.3f} m (predicting the mean goal: {base:.3f} m)")
     agent = ck.agent
     if agent.task_decoder is not None:
-        for t in (50, H, 2 * H):
+        # After 1 step the encoder has seen one transition: what it knows then comes from the
+        # observation (objects included), not from rewards along a path.
+        for t in (1, 50, H, 2 * H):
             with torch.no_grad():  # feats[..., :L] is the (moment-matched) posterior mean
                 g = agent.task_decoder(torch.as_tensor(res.feats[:, t, :L]).float())
                 g = (g * agent.goal_std + agent.goal_mean).numpy()
