@@ -195,24 +195,17 @@ def test_reward_decoder_on_the_next_state_reads_s_next_only() -> None:
     assert float(on_next) != pytest.approx(float(on_prev), rel=1e-3)
 
 
-@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
-def test_policy_can_read_the_gru_state_too(variant: str) -> None:
-    """model.policy_belief = "posterior+gru": the belief features are [posterior moments, GRU
-    state] (the posterior mean still first), the policy's action depends on the GRU part, and
-    no policy gradient reaches the encoder."""
-    base = small_cfg(variant)
+def agent_reading(variant: str, policy_belief: str, **vae) -> Agent:
+    base = small_cfg(variant, **vae)
     cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
-                                                              policy_belief="posterior+gru"))
+                                                              policy_belief=policy_belief))
     torch.manual_seed(0)
-    agent = Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
-    plain = make_agent(variant)
-    H = cfg.model.gru_hidden
-    assert agent.latent_feat_dim == plain.latent_feat_dim + H
-    batch = make_batch(t=6)
-    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
-    torch.testing.assert_close(feat[..., -H:], hs)
-    torch.testing.assert_close(feat[..., : plain.latent_feat_dim],
-                               agent.encoder.features(agent.encoder.posterior(hs)))
+    return Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
+
+
+def check_appended_belief_part(agent: Agent, feat: torch.Tensor, batch: VAEBatch, width: int) -> None:
+    """The last `width` belief values: the same from encoder_step as from encode_sequence, the
+    action depends on them, and no policy gradient reaches the VAE."""
     step_feat, _ = agent.encoder_step(batch.next_obs[0], batch.actions[0], batch.rewards[0],
                                       agent.prior(4)[1])
     torch.testing.assert_close(step_feat, feat[1])
@@ -223,13 +216,30 @@ def test_policy_can_read_the_gru_state_too(variant: str) -> None:
     f = feat[3].detach().clone()
     a0, _, _ = agent.act(obs, f, instr, deterministic=True)
     f2 = f.clone()
-    f2[:, -H:] += 0.5
+    f2[:, -width:] += 0.5
     a1, _, _ = agent.act(obs, f2, instr, deterministic=True)
     assert not torch.allclose(a0, a1)
     agent.zero_grad()
     a, _, _ = agent.act(obs, feat[3], instr, deterministic=True)
     a.sum().backward()
     assert all(p.grad is None for p in agent.vae_parameters())
+
+
+@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
+def test_policy_can_read_the_gru_state_too(variant: str) -> None:
+    """model.policy_belief = "posterior+gru": the belief features are [posterior moments, GRU
+    state] (the posterior mean still first), the policy's action depends on the GRU part, and
+    no policy gradient reaches the encoder."""
+    agent = agent_reading(variant, "posterior+gru")
+    plain = make_agent(variant)
+    H = agent.encoder.gru.hidden_size
+    assert agent.latent_feat_dim == plain.latent_feat_dim + H
+    batch = make_batch(t=6)
+    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
+    torch.testing.assert_close(feat[..., -H:], hs)
+    torch.testing.assert_close(feat[..., : plain.latent_feat_dim],
+                               agent.encoder.features(agent.encoder.posterior(hs)))
+    check_appended_belief_part(agent, feat, batch, H)
 
 
 @pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
@@ -237,11 +247,7 @@ def test_policy_can_read_the_decoded_goal(variant: str) -> None:
     """model.policy_belief = "posterior+goal": the belief features are [posterior moments, task
     decoder at the posterior mean] (standardised goal units), the action depends on that part,
     and neither the policy loss nor the decoded goal sends gradient into the VAE."""
-    base = small_cfg(variant, task_loss_coef=1.0)
-    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
-                                                              policy_belief="posterior+goal"))
-    torch.manual_seed(0)
-    agent = Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
+    agent = agent_reading(variant, "posterior+goal", task_loss_coef=1.0)
     plain = make_agent(variant)
     assert agent.latent_feat_dim == plain.latent_feat_dim + 3
     batch = make_batch(t=6)
@@ -249,31 +255,12 @@ def test_policy_can_read_the_decoded_goal(variant: str) -> None:
     post = agent.encoder.posterior(hs)
     torch.testing.assert_close(feat[..., : plain.latent_feat_dim], agent.encoder.features(post))
     torch.testing.assert_close(feat[..., -3:], agent.task_decoder(agent.encoder.moments(post)[0]))
-    step_feat, _ = agent.encoder_step(batch.next_obs[0], batch.actions[0], batch.rewards[0],
-                                      agent.prior(4)[1])
-    torch.testing.assert_close(step_feat, feat[1])
-    with torch.no_grad():  # cfohlr's hypernetwork starts independent of the belief
-        for p in agent.policy_parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    obs, instr = torch.randn(4, OBS), torch.randn(4, INSTR)
-    f = feat[3].detach().clone()
-    a0, _, _ = agent.act(obs, f, instr, deterministic=True)
-    f2 = f.clone()
-    f2[:, -3:] += 0.5
-    a1, _, _ = agent.act(obs, f2, instr, deterministic=True)
-    assert not torch.allclose(a0, a1)
-    agent.zero_grad()
-    a, _, _ = agent.act(obs, feat[3], instr, deterministic=True)
-    a.sum().backward()
-    assert all(p.grad is None for p in agent.vae_parameters())
+    check_appended_belief_part(agent, feat, batch, 3)
 
 
 def test_decoded_goal_belief_needs_a_task_decoder() -> None:
-    base = small_cfg("cfohlr")
-    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
-                                                              policy_belief="posterior+goal"))
     with pytest.raises(ValueError, match="task-loss-coef"):
-        Agent(cfg, OBS, ACT, INSTR, 3)
+        agent_reading("cfohlr", "posterior+goal")
 
 
 # ---------------------------------------------------------------- KL terms
