@@ -89,8 +89,9 @@ class ModelConfig:
     reads out the hidden goal about twice as well as its 5-d posterior (benchmarks/belief_probe.py,
     docs/benchmarks.md): the KL term squeezes the posterior toward the prior.
     "posterior+goal" = the moments and the task decoder's read-out of the posterior mean (the
-    belief's goal estimate, 3 values in train-goal standard units; VariBAD's
-    `pass_belief_to_policy`). Needs vae.task_loss_coef > 0; the true goal is never an input."""
+    belief's goal estimate, 3 values in train-goal standard units; after VariBAD's
+    `pass_belief_to_policy`). Needs vae.task_loss_coef > 0; the true goal is never an input (on
+    ML1 reach it did not raise mean-action success, docs/benchmarks.md)."""
     decode_state: bool = True
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4
