@@ -203,6 +203,7 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("train", "anneal_action_std_from"): None,  # before it, the action std was learned throughout
     ("train", "final_action_std"): 0.1,  # (only read when the ceiling is on)
     ("ppo", "success_bonus"): 0.0,  # before it, the policy trained on the env reward alone
+    ("ppo", "target_distance_coef"): 0.0,  # (the same)
 }
 
 

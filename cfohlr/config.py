@@ -149,6 +149,15 @@ class PPOConfig:
     reached, so the reward alone barely tells a policy parked there to go on; the bonus makes the
     success region pay (ours; 0 = off, the paper's and Meta-World's reward; on ML1 reach it did
     not raise mean-action success, docs/benchmarks.md)."""
+    target_distance_coef: float = 0.0
+    """Reward penalty per metre of Meta-World's info["obj_to_target"] (the distance of what the
+    task moves to the goal: the gripper for reach, the object otherwise), per step, on the raw
+    reward the policy is trained on (not what the VAE reconstructs, nor logged returns). Reach's
+    reward is flat inside the 5 cm success ball, and so is the success bonus: nothing in either
+    pulls a hand that sits at the ball's edge to its centre, and a mean action parked at the
+    edge misses half the time. The penalty has a slope everywhere, so the policy's resting point
+    should move to where it believes the goal is. It uses the hidden goal in training only
+    (ours; 0 = off, the paper's and Meta-World's reward)."""
     norm_obs: bool = True
     """Running normalisation of observations fed to the policy (VariBAD: True)."""
     norm_belief: bool = False

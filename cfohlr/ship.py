@@ -170,6 +170,8 @@ def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
         bench += ", encoder trained with the goal as a target (training only)"
     if ppo and ppo.get("success_bonus", 0.0) > 0:
         bench += ", success bonus in the policy's training reward"
+    if ppo and ppo.get("target_distance_coef", 0.0) > 0:
+        bench += ", goal-distance penalty in the policy's training reward"
     if model and model.get("policy_belief") == "posterior+goal":
         bench += ", policy reads the decoded goal estimate"
     return bench
@@ -237,6 +239,10 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         *([f"| policy reward | Meta-World's reward + {cfg.ppo.success_bonus:g} per step at which the "
            "env reported success (`ppo.success_bonus`), in training only; the VAE reconstructed "
            "the raw reward, and the returns below are raw |"] if cfg.ppo.success_bonus > 0 else []),
+        *([f"| policy reward | Meta-World's reward - {cfg.ppo.target_distance_coef:g} x the distance "
+           "(m) of what the task moves to the hidden goal (`ppo.target_distance_coef`), per step, "
+           "in training only; the VAE reconstructed the raw reward, and the returns below are raw |"]
+          if cfg.ppo.target_distance_coef > 0 else []),
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -155,7 +155,8 @@ class Trainer:
             storage.insert(policy_obs=policy_obs.cpu(), prev_obs=obs.cpu(), next_obs=next_obs.cpu(),
                            actions=action.cpu(), env_actions=env_action.cpu(), logps=logp.cpu(),
                            values=value.cpu(), rewards=reward.cpu(),
-                           successes=torch.from_numpy(res.success), feats=feat.cpu(),
+                           successes=torch.from_numpy(res.success),
+                           target_distances=torch.from_numpy(res.target_distance), feats=feat.cpu(),
                            rollout_done=torch.from_numpy(res.rollout_done).float())
             feat, hidden = agent.encoder_step(next_obs, env_action, reward.unsqueeze(-1), hidden)
             obs = torch.from_numpy(res.obs).to(dev)
@@ -165,6 +166,15 @@ class Trainer:
         self._last_value = agent.value(final_policy_obs, feat, instr).cpu()
         self._last_feat = feat.cpu()
         return storage, instr.cpu()
+
+    @staticmethod
+    def _target_distances(storage: MetaEpisodeStorage) -> torch.Tensor:
+        """(T, B) metres of info["obj_to_target"], for ppo.target_distance_coef."""
+        d = storage.target_distances
+        if torch.isnan(d).any():
+            raise ValueError("ppo.target_distance_coef > 0, but an env of this benchmark does not "
+                             "report info['obj_to_target']; set --ppo.target-distance-coef 0")
+        return d
 
     def ppo_lr(self) -> float:
         """The PPO learning rate for the iteration that starts at self.state.env_steps."""
@@ -228,6 +238,8 @@ class Trainer:
             rewards = rewards + cfg.ppo.info_gain_coef * info_gain
         if cfg.ppo.success_bonus:
             rewards = rewards + cfg.ppo.success_bonus * storage.successes
+        if cfg.ppo.target_distance_coef:
+            rewards = rewards - cfg.ppo.target_distance_coef * self._target_distances(storage)
         if cfg.ppo.norm_reward:
             rewards = self.reward_scaler.scale_meta_episode(rewards)
         adv, returns = compute_gae(rewards, storage.values, self._last_value, cfg.ppo.gamma,

@@ -43,7 +43,8 @@ class GoalBandit:
         obs = np.zeros((self.n_envs, self.obs_dim), np.float32)
         full = np.full(self.n_envs, True)
         return StepResult(obs=obs, next_obs=obs.copy(), reward=(1.0 - err).astype(np.float32),
-                          success=(err < 0.25).astype(np.float32), rollout_done=full & done,
+                          success=(err < 0.25).astype(np.float32),
+                          target_distance=err.astype(np.float32), rollout_done=full & done,
                           meta_done=full & (self.t == self.horizon * self.n_roll), rollout_index=rollout)
 
     def close(self):

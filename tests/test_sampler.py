@@ -43,7 +43,8 @@ def _actions(n: int, steps: int, seed: int = 0) -> np.ndarray:
 def _trajectory(sampler: Sampler, tasks, actions: np.ndarray) -> list[StepResult]:
     sampler.set_tasks(tasks)
     first = sampler.reset()
-    out = [StepResult(first, first, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), -1)]
+    out = [StepResult(first, first, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
+                      np.zeros(0), -1)]
     for a in actions:
         out.append(sampler.step(a))
     return out
@@ -52,7 +53,8 @@ def _trajectory(sampler: Sampler, tasks, actions: np.ndarray) -> list[StepResult
 def _assert_same(a: list[StepResult], b: list[StepResult]) -> None:
     assert len(a) == len(b)
     for x, y in zip(a, b):
-        for name in ("obs", "next_obs", "reward", "success", "rollout_done", "meta_done"):
+        for name in ("obs", "next_obs", "reward", "success", "target_distance", "rollout_done",
+                     "meta_done"):
             np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
         assert x.rollout_index == y.rollout_index
 
@@ -100,6 +102,17 @@ def test_goal_hidden_by_default_and_observable_on_request(reach):
     np.testing.assert_array_equal(h[:, :-3], o[:, :-3])
 
 
+def test_target_distance_is_the_gripper_to_goal_distance_on_reach(reach):
+    with Sampler(4, 0, 5, 1, seed=0) as s:
+        s.set_tasks(reach)
+        s.reset()
+        for a in _actions(4, 5):
+            res = s.step(a)
+            want = [np.linalg.norm(env.tcp_center - env._target_pos) for env in s._block.active]
+            np.testing.assert_allclose(res.target_distance, want, rtol=1e-5)
+            assert res.target_distance.dtype == np.float32 and np.all(res.target_distance > 0)
+
+
 def test_expert_reach_succeeds_in_both_rollouts(reach):
     expert = SawyerReachV3Policy()
     with warnings.catch_warnings():
@@ -126,7 +139,8 @@ def test_meta_episode_stats_per_rollout():
 
     def res(k, reward, success, done=False):
         return StepResult(np.zeros((2, 39)), np.zeros((2, 39)), np.asarray(reward, np.float32),
-                          np.asarray(success, np.float32), z, np.full(2, done), k)
+                          np.asarray(success, np.float32), np.zeros(2, np.float32), z,
+                          np.full(2, done), k)
 
     stats.add(res(0, [1.0, 2.0], [0, 1]))
     stats.add(res(0, [1.0, 2.0], [0, 0]))  # success at any step of the rollout counts

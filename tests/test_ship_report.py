@@ -110,6 +110,11 @@ def test_card_names_schedules_goal_decoding_and_reward_changes(shipped: Path) ->
     assert "action std capped from 20 env steps on" in card and "to 0.1 at" in card
     assert "| policy reward | Meta-World's reward + 10 per step" in card
     assert "success bonus in the policy's training reward" in card  # in the title's benchmark label
+    assert "target_distance_coef" not in card
+    penalised = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, target_distance_coef=20.0))
+    card = ship.write_card(dataclasses.replace(ck, cfg=penalised), rep, shipped, **kw)
+    assert "| policy reward | Meta-World's reward - 20 x the distance" in card
+    assert "goal-distance penalty in the policy's training reward" in card
     assert "decoder's estimate" not in card
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
                                                              policy_belief="posterior+goal"))
@@ -426,6 +431,8 @@ def test_benchmark_label_names_observation_changes() -> None:
     bonus = benchmark_label(env, {}, {"task_loss_coef": 0.0}, {"success_bonus": 10.0})
     assert "success bonus" in bonus
     assert benchmark_label(env, {}, None, {"success_bonus": 0.0}) == "ml1 (reach-v3)"
+    assert "goal-distance penalty" in benchmark_label(env, {}, None, {"target_distance_coef": 20.0})
+    assert benchmark_label(env, {}, None, {"target_distance_coef": 0.0}) == "ml1 (reach-v3)"
     reads_goal = benchmark_label(env, {}, {"task_loss_coef": 1.0}, None,
                                  {"policy_belief": "posterior+goal"})
     assert reads_goal.startswith(supervised) and "decoded goal" in reads_goal

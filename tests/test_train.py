@@ -219,6 +219,44 @@ def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch)
     assert torch.equal(stored.squeeze(-1).T, st.rewards)
 
 
+def test_target_distance_penalty_is_taken_from_the_policy_reward_only(tmp_path, monkeypatch):
+    """ppo.target_distance_coef: GAE sees reward - coef x info["obj_to_target"]; the VAE buffer
+    keeps the raw reward; an env without that info is refused by name."""
+    import torch
+
+    import cfohlr.train as train_mod
+
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, target_distance_coef=2.0,
+                                                            norm_reward=False),
+                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+    collect, gae = trainer.collect, train_mod.compute_gae
+    seen: dict[str, torch.Tensor] = {}
+
+    def spy_collect(tasks):
+        storage, instr = collect(tasks)
+        seen["storage"] = storage
+        return storage, instr
+
+    def spy_gae(rewards, *args):
+        seen["rewards"] = rewards
+        return gae(rewards, *args)
+
+    trainer.collect = spy_collect
+    monkeypatch.setattr(train_mod, "compute_gae", spy_gae)
+    trainer.run()
+    st = seen["storage"]
+    assert torch.all(st.target_distances > 0) and torch.all(st.target_distances < 1.5)  # metres
+    assert torch.allclose(seen["rewards"], st.rewards - 2.0 * st.target_distances)
+    stored = trainer.vae_buffer.state_tensors()["rewards"]
+    assert torch.equal(stored.squeeze(-1).T, st.rewards)
+
+    st.target_distances[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="obj_to_target"):
+        Trainer._target_distances(st)
+
+
 def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
     """ppo.anneal_lr: each iteration's rate is lr * (1 - env steps done / total), logged as
     ppo/lr, and the optimiser uses it; without the option the rate stays lr."""

@@ -25,6 +25,7 @@ class MetaEpisodeStorage:
     values: torch.Tensor  # (T, B)
     rewards: torch.Tensor  # (T, B) raw env rewards
     successes: torch.Tensor  # (T, B)
+    target_distances: torch.Tensor  # (T, B) metres, info["obj_to_target"] (NaN if absent)
     rollout_done: torch.Tensor  # (T, B)
     feats: torch.Tensor  # (T, B, F)
     step: int = 0
@@ -35,7 +36,7 @@ class MetaEpisodeStorage:
         return cls(
             policy_obs=z(T, B, obs_dim), prev_obs=z(T, B, obs_dim), next_obs=z(T, B, obs_dim),
             actions=z(T, B, act_dim), env_actions=z(T, B, act_dim), logps=z(T, B), values=z(T, B),
-            rewards=z(T, B), successes=z(T, B), rollout_done=z(T, B), feats=z(T, B, feat_dim),
+            rewards=z(T, B), successes=z(T, B), target_distances=z(T, B), rollout_done=z(T, B), feats=z(T, B, feat_dim),
         )
 
     def insert(self, **tensors: torch.Tensor) -> None:

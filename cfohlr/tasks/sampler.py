@@ -69,6 +69,10 @@ class StepResult:
     """(B,) float32: reward of this step."""
     success: np.ndarray
     """(B,) float32: info["success"] of this step (1.0 or 0.0)."""
+    target_distance: np.ndarray
+    """(B,) float32, metres: info["obj_to_target"] of this step, Meta-World's distance of what the
+    task moves (the gripper for reach, the object otherwise) to the goal; NaN where an env does
+    not report it. Only `ppo.target_distance_coef` reads it (training-only shaping)."""
     rollout_done: np.ndarray
     """(B,) bool: this step ended a rollout (every H steps, the meta-episode's last step too)."""
     meta_done: np.ndarray
@@ -150,13 +154,16 @@ class _EnvBlock:
             obs[i] = env.reset()[0]
 
     def step(self, actions: np.ndarray, obs: np.ndarray, next_obs: np.ndarray,
-             reward: np.ndarray, success: np.ndarray, reset_after: bool) -> None:
-        """actions (n, act_dim) in; next_obs, reward, success out; obs out if reset_after."""
+             reward: np.ndarray, success: np.ndarray, distance: np.ndarray,
+             reset_after: bool) -> None:
+        """actions (n, act_dim) in; next_obs, reward, success, distance out; obs out if
+        reset_after."""
         for i, env in enumerate(self.active):
             o, r, _terminated, _truncated, info = env.step(actions[i])
             next_obs[i] = o
             reward[i] = r
             success[i] = float(info["success"])
+            distance[i] = float(info.get("obj_to_target", np.nan))
             if reset_after:
                 obs[i] = env.reset()[0]
 
@@ -171,7 +178,8 @@ class _EnvBlock:
 # --------------------------------------------------------------------------------------------
 # Worker processes
 
-_WIDTHS = {"actions": ACT_DIM, "obs": OBS_DIM, "next_obs": OBS_DIM, "reward": 1, "success": 1}
+_WIDTHS = {"actions": ACT_DIM, "obs": OBS_DIM, "next_obs": OBS_DIM, "reward": 1, "success": 1,
+           "distance": 1}
 
 
 class _Buffers:
@@ -187,6 +195,7 @@ class _Buffers:
         self.next_obs = view("next_obs")
         self.reward = view("reward")
         self.success = view("success")
+        self.distance = view("distance")
 
 
 def _limit_threads() -> None:
@@ -232,7 +241,7 @@ def _worker_main(conn, parent_end, raw: dict, n_envs: int, lo: int, hi: int, see
             try:
                 if cmd == _CMD_STEP or cmd == _CMD_STEP_RESET:
                     block.step(buf.actions[sl], buf.obs[sl], buf.next_obs[sl], buf.reward[sl],
-                               buf.success[sl], cmd == _CMD_STEP_RESET)
+                               buf.success[sl], buf.distance[sl], cmd == _CMD_STEP_RESET)
                 elif cmd == _CMD_RESET:
                     block.reset(buf.obs[sl])
                 elif cmd == _CMD_TASKS:
@@ -442,7 +451,7 @@ class Sampler:
         np.clip(actions, -1.0, 1.0, out=buf.actions)
         if self._block is not None:
             self._block.step(buf.actions, buf.obs, buf.next_obs, buf.reward, buf.success,
-                             reset_after)
+                             buf.distance, reset_after)
         else:
             cmd = _CMD_STEP_RESET if reset_after else _CMD_STEP
             for w in range(self.n_workers):
@@ -467,6 +476,7 @@ class Sampler:
             next_obs=next_obs,
             reward=buf.reward.copy(),
             success=buf.success.copy(),
+            target_distance=buf.distance.copy(),
             rollout_done=np.full(self.n_envs, rollout_end),
             meta_done=np.full(self.n_envs, meta_end),
             rollout_index=rollout_index,
