@@ -157,7 +157,8 @@ class PPOConfig:
     pulls a hand that sits at the ball's edge to its centre, and a mean action parked at the
     edge misses half the time. The penalty has a slope everywhere, so the policy's resting point
     should move to where it believes the goal is. It uses the hidden goal in training only
-    (ours; 0 = off, the paper's and Meta-World's reward)."""
+    (ours; 0 = off, the paper's and Meta-World's reward; on ML1 reach K = 20 lifted cfohlr's
+    mean-action train success to 83% over three seeds, docs/benchmarks.md)."""
     norm_obs: bool = True
     """Running normalisation of observations fed to the policy (VariBAD: True)."""
     norm_belief: bool = False

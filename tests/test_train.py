@@ -185,14 +185,15 @@ def test_action_std_ceiling_falls_log_linearly_and_the_rollouts_use_it(tmp_path)
                 tmp_path / "bad", quiet=True)
 
 
-def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch):
-    """ppo.success_bonus: GAE sees reward + bonus x success; the VAE buffer keeps the raw reward."""
+def _run_one_iteration_spying_policy_rewards(tmp_path, monkeypatch, edit_storage=None, **ppo):
+    """One smoke iteration with the given ppo fields (reward normalisation off); returns the
+    trainer, the iteration's storage (after edit_storage) and the rewards GAE was given."""
     import torch
 
     import cfohlr.train as train_mod
 
     base = preset("smoke")
-    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, success_bonus=5.0, norm_reward=False),
+    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, norm_reward=False, **ppo),
                               train=TrainConfig(total_env_steps=base.steps_per_iter))
     trainer = Trainer(cfg, tmp_path / "run", quiet=True)
     collect, gae = trainer.collect, train_mod.compute_gae
@@ -200,8 +201,8 @@ def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch)
 
     def spy_collect(tasks):
         storage, instr = collect(tasks)
-        storage.successes = (torch.rand(storage.successes.shape, generator=torch.Generator().manual_seed(0))
-                             < 0.5).float()  # the smoke task rarely succeeds: make half the steps count
+        if edit_storage is not None:
+            edit_storage(storage)
         seen["storage"] = storage
         return storage, instr
 
@@ -212,11 +213,29 @@ def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch)
     trainer.collect = spy_collect
     monkeypatch.setattr(train_mod, "compute_gae", spy_gae)
     trainer.run()
-    st = seen["storage"]
-    assert st.successes.sum() > 0
-    assert torch.allclose(seen["rewards"], st.rewards + 5.0 * st.successes)
+    return trainer, seen["storage"], seen["rewards"]
+
+
+def _assert_vae_kept_raw_rewards(trainer, storage) -> None:
+    import torch
+
     stored = trainer.vae_buffer.state_tensors()["rewards"]  # (B, T, 1): this iteration's episodes
-    assert torch.equal(stored.squeeze(-1).T, st.rewards)
+    assert torch.equal(stored.squeeze(-1).T, storage.rewards)
+
+
+def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch):
+    """ppo.success_bonus: GAE sees reward + bonus x success; the VAE buffer keeps the raw reward."""
+    import torch
+
+    def half_succeed(storage):  # the smoke task rarely succeeds: make half the steps count
+        storage.successes = (torch.rand(storage.successes.shape,
+                                        generator=torch.Generator().manual_seed(0)) < 0.5).float()
+
+    trainer, st, rewards = _run_one_iteration_spying_policy_rewards(
+        tmp_path, monkeypatch, half_succeed, success_bonus=5.0)
+    assert st.successes.sum() > 0
+    assert torch.allclose(rewards, st.rewards + 5.0 * st.successes)
+    _assert_vae_kept_raw_rewards(trainer, st)
 
 
 def test_target_distance_penalty_is_taken_from_the_policy_reward_only(tmp_path, monkeypatch):
@@ -224,33 +243,11 @@ def test_target_distance_penalty_is_taken_from_the_policy_reward_only(tmp_path, 
     keeps the raw reward; an env without that info is refused by name."""
     import torch
 
-    import cfohlr.train as train_mod
-
-    base = preset("smoke")
-    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, target_distance_coef=2.0,
-                                                            norm_reward=False),
-                              train=TrainConfig(total_env_steps=base.steps_per_iter))
-    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
-    collect, gae = trainer.collect, train_mod.compute_gae
-    seen: dict[str, torch.Tensor] = {}
-
-    def spy_collect(tasks):
-        storage, instr = collect(tasks)
-        seen["storage"] = storage
-        return storage, instr
-
-    def spy_gae(rewards, *args):
-        seen["rewards"] = rewards
-        return gae(rewards, *args)
-
-    trainer.collect = spy_collect
-    monkeypatch.setattr(train_mod, "compute_gae", spy_gae)
-    trainer.run()
-    st = seen["storage"]
+    trainer, st, rewards = _run_one_iteration_spying_policy_rewards(
+        tmp_path, monkeypatch, target_distance_coef=2.0)
     assert torch.all(st.target_distances > 0) and torch.all(st.target_distances < 1.5)  # metres
-    assert torch.allclose(seen["rewards"], st.rewards - 2.0 * st.target_distances)
-    stored = trainer.vae_buffer.state_tensors()["rewards"]
-    assert torch.equal(stored.squeeze(-1).T, st.rewards)
+    assert torch.allclose(rewards, st.rewards - 2.0 * st.target_distances)
+    _assert_vae_kept_raw_rewards(trainer, st)
 
     st.target_distances[3, 0] = float("nan")
     with pytest.raises(ValueError, match="obj_to_target"):
