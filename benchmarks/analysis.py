@@ -30,6 +30,7 @@ import torch
 def random_ml10_checkpoint(folder: Path) -> Path:
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.config import preset
+    from cfohlr.models.factory import build_modules
     from cfohlr.tasks import load_benchmark
 
     cfg = dataclasses.replace(preset("ml10"), variant="cfohlr")
@@ -37,7 +38,7 @@ def random_ml10_checkpoint(folder: Path) -> Path:
     torch.manual_seed(0)
     k = cfg.n_components_for(len(bench.train_classes))
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 384, "n_components": k}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": cfg.variant, "benchmark": bench.name, "seed": 0, "iteration": 0,
             "env_steps": 0, "wall_time_s": 0.0}
     return ckpt_io.save(folder / "checkpoint", cfg, meta, agent, obs_rms, scaler)
@@ -110,12 +111,12 @@ def bench_tsne(repeats: int, compare: bool) -> dict:
 
 def bench_record(ck, repeats: int) -> dict:
     from cfohlr.analysis import replay
+    from cfohlr.language import embed_instructions
     from cfohlr.tasks import Sampler, load_benchmark
-    from cfohlr.train import embed_instructions
 
     bench = load_benchmark(ck.cfg.env)
     task = bench.test_tasks[0]
-    instr, _ = embed_instructions(ck.cfg, bench)
+    instr, _ = embed_instructions(ck.cfg, bench.instructions)
     rms = ck.obs_rms
 
     def one_rollout() -> None:

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.language import embed_instructions
 from cfohlr.rollout import open_sampler, run_meta_episodes, select_tasks
 from cfohlr.tasks import load_benchmark
-from cfohlr.train import embed_instructions
 
 STEPS = (50, 200, 500, 1000)
 RIDGE = (1.0, 10.0, 100.0)
@@ -33,7 +33,7 @@ def collect(ck: ckpt_io.Checkpoint, split: str, goals: int
     bench = load_benchmark(ck.cfg.env)
     tasks = select_tasks(bench, split, None, goals)
     goal = np.array([np.asarray(pickle.loads(t.task.data)["rand_vec"])[3:6] for t in tasks])
-    instr, _ = embed_instructions(ck.cfg, bench)
+    instr, _ = embed_instructions(ck.cfg, bench.instructions)
     states: list[torch.Tensor] = []
     step = ck.agent.encoder_step
 

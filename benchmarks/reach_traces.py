@@ -30,9 +30,9 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.language import embed_instructions
 from cfohlr.rollout import open_sampler, run_meta_episodes, select_tasks
 from cfohlr.tasks import load_benchmark
-from cfohlr.train import embed_instructions
 
 HAND_INIT = np.array([0.0, 0.6, 0.2])  # reach-v3's hand_init_pos
 
@@ -61,7 +61,7 @@ def main() -> None:
     bench = load_benchmark(ck.cfg.env)
     tasks = select_tasks(bench, "train", None, args.goals)
     goals = np.array([np.asarray(pickle.loads(t.task.data)["rand_vec"])[3:6] for t in tasks])
-    instr, _ = embed_instructions(ck.cfg, bench)
+    instr, _ = embed_instructions(ck.cfg, bench.instructions)
     H = ck.cfg.env.horizon
     hand = np.zeros((len(tasks), 2 * H, 3))
     reward = np.zeros((len(tasks), 2 * H))

@@ -33,6 +33,7 @@ import torch
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import preset
+from cfohlr.models.factory import build_modules
 from cfohlr.train import Trainer
 
 SEQ_KEYS = ("prev_obs", "actions", "rewards", "next_obs", "rollout_done")
@@ -85,7 +86,7 @@ def fit(args: argparse.Namespace) -> None:
         vae=dataclasses.replace(cfg.vae, lr=args.lr, kl_weight=args.kl, updates_per_iter=1),
         model=dataclasses.replace(cfg.model, reward_decoder_input=args.reward_input))
     obs_dim, act_dim = data["prev_obs"].shape[-1], data["actions"].shape[-1]
-    agent, _, _ = ckpt_io.build_modules(cfg, obs_dim, act_dim, 384, 1)
+    agent, _, _ = build_modules(cfg, obs_dim, act_dim, 384, 1)
     opt = torch.optim.Adam(agent.vae_parameters(), lr=args.lr)
     buffer = VAEBuffer(n_train)
     buffer.add(*(data[k][:, :n_train] for k in SEQ_KEYS[:3]), data["next_obs"][:, :n_train],

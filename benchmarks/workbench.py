@@ -36,6 +36,7 @@ PAGES = ("overview", "latents", "gates", "replay", "evaluation", "training")
 def random_checkpoint(folder: Path, preset_name: str) -> Path:
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.config import preset
+    from cfohlr.models.factory import build_modules
     from cfohlr.tasks import load_benchmark
 
     cfg = dataclasses.replace(preset(preset_name), variant="cfohlr")
@@ -43,7 +44,7 @@ def random_checkpoint(folder: Path, preset_name: str) -> Path:
     torch.manual_seed(0)
     k = cfg.n_components_for(len(bench.train_classes))
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 384, "n_components": k}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": cfg.variant, "benchmark": bench.name, "seed": 0, "iteration": 0,
             "env_steps": 0, "wall_time_s": 0.0}
     path = ckpt_io.save(folder / f"{preset_name}-random" / "checkpoint", cfg, meta, agent,

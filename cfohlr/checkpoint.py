@@ -26,9 +26,10 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from cfohlr.algo.normalization import RewardScaler, RunningMeanStd
 from cfohlr.config import Config, from_dict, to_dict
 from cfohlr.models.agent import Agent
+from cfohlr.models.factory import build_modules
+from cfohlr.models.normalization import RewardScaler, RunningMeanStd
 
 FORMAT = "cfohlr-checkpoint"
 FORMAT_VERSION = 1
@@ -51,15 +52,6 @@ class Checkpoint:
     reward_scaler: RewardScaler
     optim_state: dict[str, Any] | None = field(default=None, repr=False)
     resume_tensors: dict[str, torch.Tensor] | None = field(default=None, repr=False)
-
-
-def build_modules(cfg: Config, obs_dim: int, act_dim: int, instr_dim: int, n_components: int
-                  ) -> tuple[Agent, RunningMeanStd, RewardScaler]:
-    """A fresh agent and normalisers of these sizes, on cfg.device."""
-    agent = Agent(cfg, obs_dim=obs_dim, act_dim=act_dim, instr_dim=instr_dim,
-                  n_components=n_components).to(cfg.device)
-    obs_rms = RunningMeanStd((obs_dim,)).to(cfg.device)
-    return agent, obs_rms, RewardScaler(cfg.ppo.gamma).to(cfg.device)
 
 
 def git_commit() -> str | None:

@@ -106,8 +106,8 @@ def cmd_info(argv: list[str]) -> int:
 def _info_variant(variant: str, preset_name: str, as_json: bool) -> int:
     import dataclasses
 
-    from cfohlr.checkpoint import build_modules
     from cfohlr.config import preset
+    from cfohlr.models.factory import build_modules
 
     cfg = dataclasses.replace(preset(preset_name), variant=variant)
     instr_dim = 384 if cfg.use_language else 0  # the default all-MiniLM-L6-v2 width

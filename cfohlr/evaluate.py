@@ -5,7 +5,7 @@ rollout, return = the sum of its raw rewards. Rollout 1 is zero-shot; rollout 2 
 rollout of the task; "max" is success in either (the paper's maximum success rate). A class's
 score is the mean over its goals (and evaluation seeds); a split's is the mean over its classes.
 Across checkpoints of one variant (training seeds): mean with a 95% t-interval, optionally the
-IQM with a bootstrap interval (cfohlr.analysis.stats).
+IQM with a bootstrap interval (cfohlr.stats).
 
 eval.json (schema "cfohlr-eval", version 1) is written into the checkpoint folder:
     schema, schema_version, created_at
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.analysis import stats
+from cfohlr import stats
 from cfohlr.rollout import TaskSelectionError, open_sampler, run_meta_episodes, select_tasks
 
 SCHEMA = "cfohlr-eval"
@@ -75,8 +75,8 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
     when write). goals: instances per class (the first `goals`; clamped to what a class has,
     with a note); seeds: evaluation seeds (policy noise when not deterministic). progress:
     a tqdm bar (True), none (False), or a callable receiving the env steps of every step."""
+    from cfohlr.language import embed_instructions
     from cfohlr.tasks import load_benchmark
-    from cfohlr.train import embed_instructions
 
     ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
                                                                                  device=device)
@@ -111,7 +111,7 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
         notes.append("deterministic policy and deterministic Meta-World resets: every seed "
                      "repeats the same episodes")
 
-    instr, _ = embed_instructions(ck.cfg, bench)
+    instr, _ = embed_instructions(ck.cfg, bench.instructions)
     instr = instr if ck.cfg.use_language else None
     obs_rms = ck.obs_rms if ck.cfg.ppo.norm_obs else None
     H = horizon or ck.cfg.env.horizon

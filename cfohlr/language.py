@@ -19,11 +19,15 @@ os.environ["TRANSFORMERS_OFFLINE"] = "1"
 
 import json
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from cfohlr.config import Config
 
 DEFAULT_SENTENCE_ENCODER = "all-MiniLM-L6-v2"
 # Names served by the packaged copy of sentence-transformers/all-MiniLM-L6-v2.
@@ -184,3 +188,16 @@ def shared_encoder(name_or_path: str = DEFAULT_SENTENCE_ENCODER, device: str = "
     """One SentenceEncoder per (model, device) per process: loading costs seconds, and the
     trainer, evaluation, latents, gates and replay all embed instructions."""
     return SentenceEncoder(name_or_path, device)
+
+
+def embed_instructions(cfg: Config, instructions: Mapping[str, str]
+                       .instructions) -> tuple[dict[str, Tensor], int]:
+    """Sentence embedding (D,) of each category's instruction ({category: text}, e.g.
+    Benchmark.instructions), and D; D = 0 and empty embeddings when the variant has no language
+    gate, so no sentence encoder is loaded."""
+    if not cfg.use_language:
+        return {c: torch.zeros(0) for c in instructions}, 0
+    encoder = shared_encoder(cfg.model.sentence_encoder)
+    names = list(instructions)
+    emb = encoder.encode([instructions[n] for n in names])
+    return {n: emb[i].float().cpu() for i, n in enumerate(names)}, encoder.dim

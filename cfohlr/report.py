@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.analysis import stats
+from cfohlr import stats
 from cfohlr.evaluate import EVAL_FILE, EvaluationError, aggregate, is_stale, read_eval
 from cfohlr.ship import CARD_FILE, LATENT_FILE, benchmark_label
 

@@ -34,8 +34,8 @@ from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 
 if TYPE_CHECKING:
-    from cfohlr.algo.normalization import RunningMeanStd
     from cfohlr.config import Config
+    from cfohlr.models.normalization import RunningMeanStd
 
 
 class TaskSelectionError(ValueError):

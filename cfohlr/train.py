@@ -26,6 +26,8 @@ from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import Config, to_dict
+from cfohlr.language import embed_instructions
+from cfohlr.models.factory import build_modules
 from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
 
@@ -62,20 +64,6 @@ class TaskSampler:
         return chosen
 
 
-def embed_instructions(cfg: Config, benchmark: Benchmark) -> tuple[dict[str, torch.Tensor], int]:
-    """Sentence embedding (D,) of each category's instruction, and D (0 when the variant has no
-    language gate, so no sentence encoder is loaded)."""
-    if not cfg.use_language:
-        return {c: torch.zeros(0) for c in benchmark.categories}, 0
-    from cfohlr.language import shared_encoder
-
-    encoder = shared_encoder(cfg.model.sentence_encoder)
-    texts = {t.category: t.instruction for t in benchmark.train_tasks + benchmark.test_tasks}
-    names = list(texts)
-    emb = encoder.encode([texts[n] for n in names])
-    return {n: emb[i].float().cpu() for i, n in enumerate(names)}, encoder.dim
-
-
 @dataclasses.dataclass
 class TrainState:
     iteration: int = 0
@@ -101,10 +89,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         self.benchmark = benchmark or load_benchmark(cfg.env)
-        self.instr, instr_dim = embed_instructions(cfg, self.benchmark)
+        self.instr, instr_dim = embed_instructions(cfg, self.benchmark.instructions)
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
         self.sampler = sampler or Sampler.from_config(cfg.env, cfg.seed)
-        self.agent, self.obs_rms, self.reward_scaler = ckpt_io.build_modules(
+        self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
         # The hidden goals, only as targets of the task decoder (vae.task_loss_coef).
         self.goal_of: dict[str, torch.Tensor] = {}

@@ -15,6 +15,7 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import figures, gates, latents, replay
 from cfohlr.config import preset
 from cfohlr.evaluate import aggregate, evaluate_checkpoint
+from cfohlr.models.factory import build_modules
 from cfohlr.rollout import ScriptedPolicy, TaskSelectionError, expert_policy, select_tasks
 from cfohlr.tasks import Sampler, load_benchmark_by_name
 
@@ -26,7 +27,7 @@ def make_checkpoint(path, variant="no_c2f", instr_dim=0, seed=0):
     cfg = dataclasses.replace(preset("smoke"), variant=variant, seed=seed)
     torch.manual_seed(seed)
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": instr_dim, "n_components": 1}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": seed, "iteration": 1,
             "env_steps": 960, "wall_time_s": 1.0}
     return ckpt_io.save(path, cfg, meta, agent, obs_rms, scaler)

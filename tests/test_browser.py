@@ -43,11 +43,12 @@ def _free_port() -> int:
 def _make_checkpoint(path: Path) -> None:
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.config import preset
+    from cfohlr.models.factory import build_modules
 
     cfg = dataclasses.replace(preset("smoke"), variant="cfohlr")
     torch.manual_seed(0)
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 384, "n_components": 1}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     ckpt_io.save(path, cfg, {**sizes, "variant": "cfohlr", "benchmark": "smoke", "seed": 0,
                              "iteration": 2, "env_steps": 640, "wall_time_s": 3.0},
                  agent, obs_rms, scaler)

@@ -14,6 +14,7 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import preset
+from cfohlr.models.factory import build_modules
 
 SIZES = {"obs_dim": 39, "act_dim": 4, "instr_dim": 8, "n_components": 3}
 
@@ -29,7 +30,7 @@ def make(variant: str = "cfohlr", policy_belief: str = "posterior"):
     torch.manual_seed(0)
     sizes = dict(SIZES, instr_dim=SIZES["instr_dim"] if cfg.use_language else 0,
                  n_components=cfg.n_components_for(SIZES["n_components"]))
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     obs_rms.update(torch.randn(50, 39) * 3 + 1)  # non-trivial statistics must survive the trip
     agent.update_belief_stats(torch.randn(50, agent.latent_feat_dim) * 0.3 + 0.5)
     agent.update_vae_obs_stats(torch.randn(50, 39) * 0.1 + 0.6)
@@ -73,7 +74,7 @@ def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
     old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False),
                                   vae=dataclasses.replace(cfg.vae, norm_obs=False))
     torch.manual_seed(0)
-    old_agent, _, _ = ckpt_io.build_modules(old_cfg, **{k: meta[k] for k in SIZES})
+    old_agent, _, _ = build_modules(old_cfg, **{k: meta[k] for k in SIZES})
     assert old_agent.belief_rms is None
     ckpt_io.save(tmp_path / "ck", old_cfg, meta, old_agent, obs_rms, scaler)
     data = json.loads((tmp_path / "ck" / "config.json").read_text())
@@ -100,7 +101,7 @@ def test_vae_state_normalisation_is_what_the_encoder_and_decoders_read():
     cfg, meta, agent, obs_rms, scaler = make("varibad")
     off = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, norm_obs=False))
     torch.manual_seed(0)
-    plain, _, _ = ckpt_io.build_modules(off, **{k: meta[k] for k in SIZES})
+    plain, _, _ = build_modules(off, **{k: meta[k] for k in SIZES})
     plain.load_state_dict({k: v for k, v in agent.state_dict().items()
                            if not k.startswith("vae_obs_rms.")})
     rms = agent.vae_obs_rms
@@ -137,7 +138,7 @@ def test_belief_normalisation_is_what_the_policy_sees():
     cfg, meta, agent, obs_rms, scaler = make("varibad")
     off = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
     torch.manual_seed(0)
-    plain, _, _ = ckpt_io.build_modules(off, **{k: meta[k] for k in SIZES})
+    plain, _, _ = build_modules(off, **{k: meta[k] for k in SIZES})
     plain.load_state_dict({k: v for k, v in agent.state_dict().items()
                            if not k.startswith("belief_rms.")})
     obs, feat = torch.randn(5, 39), torch.randn(5, agent.latent_feat_dim)

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.analysis.stats import bootstrap_interval, iqm, summarize, t_interval
 from cfohlr.config import preset
 from cfohlr.evaluate import (
     SCHEMA_VERSION,
@@ -25,6 +24,8 @@ from cfohlr.evaluate import (
     validate_eval,
     write_eval,
 )
+from cfohlr.models.factory import build_modules
+from cfohlr.stats import bootstrap_interval, iqm, summarize, t_interval
 
 
 def make_checkpoint(path, variant="no_c2f", seed=0, env_steps=960):
@@ -32,7 +33,7 @@ def make_checkpoint(path, variant="no_c2f", seed=0, env_steps=960):
     cfg = dataclasses.replace(preset("smoke"), variant=variant, seed=seed)
     torch.manual_seed(seed)
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 0, "n_components": 1}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": seed, "iteration": 1,
             "env_steps": env_steps, "wall_time_s": 1.0}
     return ckpt_io.save(path, cfg, meta, agent, obs_rms, scaler)

@@ -8,14 +8,14 @@ import math
 
 import torch
 
-from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import TrainConfig, preset
+from cfohlr.models.factory import build_modules
 from cfohlr.train import Trainer
 
 
 def test_belief_change_is_the_gaussian_kl_of_the_feature_moments():
     cfg = dataclasses.replace(preset("smoke"), variant="varibad")
-    agent, _, _ = ckpt_io.build_modules(cfg, 39, 4, 384, 1)
+    agent, _, _ = build_modules(cfg, 39, 4, 384, 1)
     L = agent.latent_dim
     before = torch.zeros(2, agent.latent_feat_dim)
     after = torch.zeros(2, agent.latent_feat_dim)

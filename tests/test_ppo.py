@@ -5,9 +5,9 @@ import math
 import torch
 
 from cfohlr.algo.gae import compute_gae
-from cfohlr.algo.normalization import RewardScaler, RunningMeanStd
 from cfohlr.algo.ppo import PPOBatch, ppo_loss
 from cfohlr.config import PPOConfig
+from cfohlr.models.normalization import RewardScaler, RunningMeanStd
 
 
 def plain_gae(rewards, values, last_value, gamma, lam):

@@ -39,7 +39,7 @@ def _weights_digest(file: Path) -> str:
 
 def run_digest(case: str, out: Path) -> dict[str, str]:
     """Train the reference case into `out`; digests of its progress.csv and model.safetensors."""
-    from cfohlr.config import TrainConfig, preset
+    from cfohlr.config import preset
     from cfohlr.train import Trainer
 
     if case == "smoke":

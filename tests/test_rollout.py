@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import preset
+from cfohlr.models.factory import build_modules
 from cfohlr.rollout import (
     ScriptedPolicy,
     TaskSelectionError,
@@ -83,7 +83,7 @@ def test_batches_are_padded_and_results_keep_task_order(reach):
 def _agent(variant="no_c2f"):
     cfg = dataclasses.replace(preset("smoke"), variant=variant)
     torch.manual_seed(0)
-    agent, obs_rms, _ = ckpt_io.build_modules(cfg, 39, 4, 8 if cfg.use_language else 0, 2)
+    agent, obs_rms, _ = build_modules(cfg, 39, 4, 8 if cfg.use_language else 0, 2)
     return cfg, agent, obs_rms
 
 

@@ -16,9 +16,9 @@ import pytest
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import cli, report, ship
-from cfohlr.analysis.stats import t_interval
 from cfohlr.config import TrainConfig, preset
 from cfohlr.evaluate import read_eval, write_eval
+from cfohlr.stats import t_interval
 from cfohlr.train import Trainer
 from workbench import checkpoints
 

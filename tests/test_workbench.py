@@ -22,6 +22,7 @@ from streamlit.testing.v1 import AppTest
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import preset
+from cfohlr.models.factory import build_modules
 from workbench import checkpoints, exports, training
 from workbench.progress import CountingAgent
 
@@ -39,7 +40,7 @@ def make_checkpoint(path: Path, variant: str = "cfohlr", seed: int = 0) -> Path:
     torch.manual_seed(seed)
     instr_dim = MINILM_DIM if cfg.use_language else 0
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": instr_dim, "n_components": 1}
-    agent, obs_rms, scaler = ckpt_io.build_modules(cfg, **sizes)
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": seed, "iteration": 2,
             "env_steps": 640, "wall_time_s": 3.0}
     out = ckpt_io.save(path, cfg, meta, agent, obs_rms, scaler)

@@ -246,8 +246,8 @@ def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instr
                    ) -> Counterfactual:
     """Run `task` ("push-v3/3", or a class name for its first `goals` instances) with its own
     instruction and with `instruction`, side by side (same goals, same seed)."""
+    from cfohlr.language import embed_instructions
     from cfohlr.tasks import load_benchmark
-    from cfohlr.train import embed_instructions
 
     ck = _load(checkpoint)
     require_gate(ck)
@@ -259,7 +259,7 @@ def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instr
         first = find_task(bench, f"{prefix + ':' if prefix else ''}{name}/0")
         specs = [t for t in bench.tasks(first.split) if t.category == name][:max(1, goals)]
     emb_new, clean, notes = embed(ck, [instruction], encoder)
-    own, _ = embed_instructions(ck.cfg, bench)
+    own, _ = embed_instructions(ck.cfg, bench.instructions)
     instr = torch.cat([torch.stack([own[t.category] for t in specs]),
                        emb_new.expand(len(specs), -1)])
     both = specs + specs

@@ -128,8 +128,8 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     CHECKPOINT/cache/latents-<hash>.npz, keyed by the checkpoint and the request. progress: a
     tqdm bar (True), none, or a callable receiving the env steps of every step.
     """
+    from cfohlr.language import embed_instructions
     from cfohlr.tasks import load_benchmark
-    from cfohlr.train import embed_instructions
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))
@@ -150,7 +150,7 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
             return LatentSet.load(file)
         except (ValueError, OSError, KeyError):
             file.unlink(missing_ok=True)  # an old or torn cache file: recompute
-    instr, _ = embed_instructions(ck.cfg, bench)
+    instr, _ = embed_instructions(ck.cfg, bench.instructions)
     bar = None
     update = progress if callable(progress) else None
     if progress is True:

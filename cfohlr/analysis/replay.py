@@ -362,9 +362,9 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
     """Record one meta-episode of a checkpoint's agent on task "push-v3/3" (or
     "test:push-v3/3"); saved to `out` (npz) when given."""
     from cfohlr import checkpoint as ckpt_io
+    from cfohlr.language import embed_instructions
     from cfohlr.rollout import find_task, open_sampler
     from cfohlr.tasks import load_benchmark
-    from cfohlr.train import embed_instructions
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))
@@ -372,7 +372,7 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
     spec = find_task(bench, task)
     instr = None
     if ck.cfg.use_language:
-        emb, _ = embed_instructions(ck.cfg, bench)
+        emb, _ = embed_instructions(ck.cfg, bench.instructions)
         instr = emb[spec.category]
     H = horizon or ck.cfg.env.horizon
     rec = record(ck.agent, spec, instr=instr, obs_rms=ck.obs_rms if ck.cfg.ppo.norm_obs else None,

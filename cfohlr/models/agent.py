@@ -21,12 +21,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from cfohlr.algo.normalization import RunningMeanStd
 from cfohlr.config import Config, VAEConfig
 from cfohlr.models.contrastive import holistic_contrastive_loss, local_contrastive_loss
 from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, categorical_kl_uniform, gaussian_kl
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
+from cfohlr.models.normalization import RunningMeanStd
 from cfohlr.models.task_encoder import TaskEncoder
 from cfohlr.tasks.goals import GOAL_DIM
 

@@ -69,6 +69,11 @@ class Benchmark:
         """The classes of a split, in benchmark order."""
         return self.train_classes if _check_split(split) == "train" else self.test_classes
 
+    @property
+    def instructions(self) -> dict[str, str]:
+        """{category: instruction} of every class, train then test."""
+        return {t.category: t.instruction for t in self.train_tasks + self.test_tasks}
+
 
 def _check_split(split: str) -> str:
     if split not in SPLITS:
