@@ -77,8 +77,7 @@ class Shipped:
     @property
     def benchmark(self) -> str:
         """"ml10", or "ml1 (push-v3)" for the one-class benchmarks (ship.benchmark_label)."""
-        return benchmark_label(self.env, self.meta, self.config.get("vae"), self.config.get("ppo"),
-                               self.config.get("model"))
+        return benchmark_label(self.config, self.meta)
 
     @property
     def stale(self) -> bool:

@@ -150,29 +150,26 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.1f} s"
 
 
-def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
-                    vae: dict[str, Any] | None = None, ppo: dict[str, Any] | None = None,
-                    model: dict[str, Any] | None = None) -> str:
-    """"ml10", "ml1 (reach-v3)", plus what differs from Meta-World's observation, from a
-    checkpoint's config.json "env" section and meta.json (what card and report group by), and
-    whether the encoder was trained with the hidden goal as a target (config.json's "vae"
-    section: such runs are never pooled with the paper-objective seeds either) or the policy with
-    a success bonus in its reward ("ppo" section), and whether the policy read the task decoder's
-    goal estimate ("model" section)."""
+def benchmark_label(config: dict[str, Any], meta: dict[str, Any]) -> str:
+    """"ml10", "ml1 (reach-v3)", plus what differs from the paper's setting, from a checkpoint's
+    config.json and meta.json: what card and report group by, so that runs of different settings
+    are never pooled."""
+    env = config.get("env", {})
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
+    vae, ppo, model = config.get("vae") or {}, config.get("ppo") or {}, config.get("model") or {}
     if env.get("goal_observable"):
         bench += ", goal in the observation (oracle, nothing to infer)"
     if env.get("hide_objects"):
         bench += ", object positions hidden from the observation"
-    if vae and vae.get("task_loss_coef", 0.0) > 0:
+    if vae.get("task_loss_coef", 0.0) > 0:
         bench += ", encoder trained with the goal as a target (training only)"
-    if ppo and ppo.get("success_bonus", 0.0) > 0:
+    if ppo.get("success_bonus", 0.0) > 0:
         bench += ", success bonus in the policy's training reward"
-    if ppo and ppo.get("target_distance_coef", 0.0) > 0:
+    if ppo.get("target_distance_coef", 0.0) > 0:
         bench += ", goal-distance penalty in the policy's training reward"
-    if model and model.get("policy_belief") == "posterior+goal":
+    if model.get("policy_belief") == "posterior+goal":
         bench += ", policy reads the decoded goal estimate"
     return bench
 
@@ -180,8 +177,7 @@ def benchmark_label(env: dict[str, Any], meta: dict[str, Any],
 def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
     from cfohlr.config import to_dict
 
-    cfg = to_dict(ck.cfg)
-    return benchmark_label(cfg["env"], ck.meta, cfg["vae"], cfg["ppo"], cfg["model"])
+    return benchmark_label(to_dict(ck.cfg), ck.meta)
 
 
 def _last_progress(folder: Path) -> dict[str, str]:

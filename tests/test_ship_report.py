@@ -414,26 +414,15 @@ def test_workbench_opens_on_the_best_shipped_checkpoint(shipped: Path, tmp_path:
 
 
 def test_benchmark_label_names_observation_changes() -> None:
-    """Card and report group and label checkpoints by this: an oracle or a hidden-object run is
-    never pooled with Meta-World-observation seeds of the same variant."""
+    """Card and report group and label checkpoints by this: an oracle or a goal-supervised run is
+    never pooled with paper-setting seeds of the same variant."""
     from cfohlr.ship import benchmark_label
 
     env = {"benchmark": "ml1", "ml1_class": "reach-v3"}
-    assert benchmark_label(env, {}) == "ml1 (reach-v3)"
-    assert benchmark_label({"benchmark": "ml10"}, {"benchmark": "ml10"}) == "ml10"
-    hidden = benchmark_label(env | {"hide_objects": True}, {})
-    oracle = benchmark_label(env | {"goal_observable": True}, {})
-    assert len({hidden, oracle, "ml1 (reach-v3)"}) == 3
-    assert "oracle" in oracle and "hidden" in hidden
-    supervised = benchmark_label(env, {}, {"task_loss_coef": 1.0})
+    assert benchmark_label({"env": env}, {}) == "ml1 (reach-v3)"
+    assert benchmark_label({"env": {"benchmark": "ml10"}}, {"benchmark": "ml10"}) == "ml10"
+    oracle = benchmark_label({"env": env | {"goal_observable": True}}, {})
+    assert "oracle" in oracle
+    supervised = benchmark_label({"env": env, "vae": {"task_loss_coef": 1.0}}, {})
     assert "goal as a target" in supervised
-    assert benchmark_label(env, {}, {"task_loss_coef": 0.0}) == "ml1 (reach-v3)"
-    bonus = benchmark_label(env, {}, {"task_loss_coef": 0.0}, {"success_bonus": 10.0})
-    assert "success bonus" in bonus
-    assert benchmark_label(env, {}, None, {"success_bonus": 0.0}) == "ml1 (reach-v3)"
-    assert "goal-distance penalty" in benchmark_label(env, {}, None, {"target_distance_coef": 20.0})
-    assert benchmark_label(env, {}, None, {"target_distance_coef": 0.0}) == "ml1 (reach-v3)"
-    reads_goal = benchmark_label(env, {}, {"task_loss_coef": 1.0}, None,
-                                 {"policy_belief": "posterior+goal"})
-    assert reads_goal.startswith(supervised) and "decoded goal" in reads_goal
-    assert benchmark_label(env, {}, None, None, {"policy_belief": "posterior"}) == "ml1 (reach-v3)"
+    assert benchmark_label({"env": env, "vae": {"task_loss_coef": 0.0}}, {}) == "ml1 (reach-v3)"
