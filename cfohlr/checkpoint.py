@@ -27,6 +27,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from cfohlr.config import Config, from_dict, to_dict
+from cfohlr.experimental import LEVERS
 from cfohlr.models.agent import Agent
 from cfohlr.models.factory import build_modules
 from cfohlr.models.normalization import RewardScaler, RunningMeanStd
@@ -180,32 +181,69 @@ def _read_json(file: Path) -> dict[str, Any]:
 
 
 # Options added after checkpoints were shipped, with the value that reproduces those checkpoints
-# (the dataclass default is what new runs get).
+# (the dataclass default is what new runs get). The experimental levers declare their own
+# (cfohlr.experimental: LEGACY, and defaults that are off).
 _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
-    ("ppo", "info_gain_coef"): 0.0,  # before it, no belief-change bonus
     ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
-    ("env", "hide_objects"): False,  # before it, every observation had its objects
-    ("env", "goal_observable"): False,  # before it, every run was goal-hidden
-    ("model", "reward_decoder_input"): "transition",  # before it, the decoder read (s_t, a_t)
-    ("vae", "norm_obs"): False,  # before it, the VAE read raw states
-    ("model", "policy_belief"): "posterior",  # before it, the policy read the posterior only
-    ("train", "freeze_encoder_at"): None,  # before it, the encoder trained throughout
     ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
-    ("vae", "task_loss_coef"): 0.0,  # before it, no task decoder
-    ("train", "anneal_action_std_from"): None,  # before it, the action std was learned throughout
-    ("train", "final_action_std"): 0.1,  # (only read when the ceiling is on)
-    ("ppo", "success_bonus"): 0.0,  # before it, the policy trained on the env reward alone
-    ("ppo", "target_distance_coef"): 0.0,  # (the same)
+}
+
+# Research levers deleted in the redesign (docs/notebook/README.md says what each did), with the
+# value that meant "off": a checkpoint that used one cannot be rebuilt by this version.
+_REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
+    ("env", "hide_objects"): False,
+    ("model", "reward_decoder_input"): "transition",
+    ("model", "policy_belief"): "posterior",
+    ("ppo", "info_gain_coef"): 0.0,
+    ("ppo", "success_bonus"): 0.0,
+    ("ppo", "target_distance_coef"): 0.0,
+    ("vae", "norm_obs"): False,
+    ("train", "anneal_action_std_from"): None,
+    ("train", "final_action_std"): ...,  # any value: it was read only with the line above
 }
 
 
 def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
-    """A config.json of an older checkpoint, with the options it predates set to what it used."""
+    """A config.json of an older checkpoint in today's layout: the options it predates set to
+    what it used, experimental options moved under "experimental". Raises CheckpointError for a
+    checkpoint trained with a lever that was deleted."""
     for (section, name), value in _ADDED_OPTIONS.items():
         part = data.get(section)
         if isinstance(part, dict) and name not in part:
             part[name] = value
+    experimental = data.setdefault("experimental", {})
+    for lever in LEVERS:
+        for old, new in lever.LEGACY.items():
+            section, name = old.split(".")
+            part = data.get(section)
+            if isinstance(part, dict) and name in part:
+                experimental.setdefault(lever.NAME, {})[new] = part.pop(name)
+    for (section, name), off in _REMOVED_OPTIONS.items():
+        part = data.get(section)
+        if not isinstance(part, dict) or name not in part:
+            continue
+        value = part.pop(name)
+        if off is not ... and value != off:
+            raise CheckpointError(f"this checkpoint was trained with {section}.{name} = {value!r}, a "
+                                  "research option removed in the redesign (docs/notebook/README.md);"
+                                  " load it with cfohlr before that change (git log)")
     return data
+
+
+def _upgrade_tensor_names(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Tensor names of older checkpoints in today's layout (the levers' LEGACY_TENSORS: exact
+    names, or prefixes ending in '.')."""
+    renames = {old: new for lever in LEVERS for old, new in getattr(lever, "LEGACY_TENSORS", {}).items()}
+    if not renames:
+        return tensors
+    out = {}
+    for key, value in tensors.items():
+        for old, new in renames.items():
+            if key == old or (old.endswith(".") and key.startswith(old)):
+                key = new + key[len(old):]
+                break
+        out[key] = value
+    return out
 
 
 def load(path: str | Path, device: str | None = None, with_optim: bool = False) -> Checkpoint:
@@ -218,6 +256,8 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     meta = read_meta(path)
     try:
         cfg = from_dict(upgrade_config(_read_json(path / "config.json")))
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/config.json does not match this cfohlr's Config ({e}); "
                               "it was written by another version") from None
@@ -233,7 +273,7 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/meta.json lacks the model sizes ({e})") from None
     try:
-        tensors = load_file(path / "model.safetensors", device="cpu")
+        tensors = _upgrade_tensor_names(load_file(path / "model.safetensors", device="cpu"))
     except Exception as e:  # safetensors raises its own error types for truncated headers/data
         raise CheckpointError(f"{path}/model.safetensors is truncated or corrupt ({type(e).__name__}: "
                               f"{e}); use an earlier checkpoint or retrain") from None

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, get_type_hints
+
+from cfohlr.experimental import ExperimentalConfig
 
 BenchmarkName = Literal["smoke", "ml1", "ml10", "ml45"]
 VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae"]
@@ -40,16 +42,6 @@ class EnvConfig:
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
-    hide_objects: bool = False
-    """Zero the object slots of every observation (positions and quaternions of the objects, now
-    and one frame before). For classes whose reward ignores the objects (reach): Meta-World draws
-    the puck's position per task, so in the observation it names the train task and lets policy
-    and decoder memorise goals instead of inferring them from rewards (ours; off = Meta-World's
-    observation, the paper's)."""
-    goal_observable: bool = False
-    """Oracle setting for calibration, not meta-RL: put the goal into the observation (Meta-World's
-    non-partially-observable envs), so nothing is left to infer. Off = the benchmarks' goal-hidden
-    envs (the paper's)."""
 
     @property
     def meta_episode_len(self) -> int:
@@ -78,20 +70,6 @@ class ModelConfig:
     """K_y, mixture components of q(y|h). 0 = the number of train categories (paper). varibad forces 1."""
     decoder_hidden: tuple[int, ...] = (64, 32)
     """Hidden sizes of the reward and state decoders (VariBAD: 64, 32)."""
-    reward_decoder_input: Literal["transition", "next_state"] = "transition"
-    """What the reward decoder reads besides z: "transition" = (s_t, a_t) (ours, the first
-    version), "next_state" = s_{t+1} only (VariBAD's default: input_prev_state and input_action
-    off), which leaves it the reward's function of where the hand ended up, not the dynamics."""
-    policy_belief: Literal["posterior", "posterior+gru", "posterior+goal"] = "posterior"
-    """What the policy and critic read of the belief: "posterior" = the posterior's moments
-    (VariBAD, the paper's z_t), "posterior+gru" = those and the encoder's GRU state (H values,
-    detached, so still no policy gradient into the encoder). On ML1 reach the varibad GRU state
-    reads out the hidden goal about twice as well as its 5-d posterior (benchmarks/belief_probe.py,
-    docs/benchmarks.md): the KL term squeezes the posterior toward the prior.
-    "posterior+goal" = the moments and the task decoder's read-out of the posterior mean (the
-    belief's goal estimate, 3 values in train-goal standard units; after VariBAD's
-    `pass_belief_to_policy`). Needs vae.task_loss_coef > 0; the true goal is never an input (on
-    ML1 reach it did not raise mean-action success, docs/benchmarks.md)."""
     decode_state: bool = True
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4
@@ -118,7 +96,7 @@ class PPOConfig:
     """Adam learning rate (SDVT ML10: 7e-4)."""
     anneal_lr: bool = False
     """Decay the learning rate linearly from lr to 0 over train.total_env_steps, set at the start
-    of each iteration from the env steps done (CleanRL's default; ours: off, SDVT keeps it
+    of each iteration from the env steps done (CleanRL's default; ours: off, as SDVT keeps it
     constant). The schedule follows train.total_env_steps, so changing that on --resume bends it."""
     clip: float = 0.1
     """Ratio clip epsilon (SDVT: 0.1)."""
@@ -138,34 +116,12 @@ class PPOConfig:
     """Gradient-norm clip (VariBAD: 0.5)."""
     clip_value: bool = True
     """Clip the value update like the ratio (VariBAD: True)."""
-    info_gain_coef: float = 0.0
-    """Reward bonus per nat of belief change, KL(b_{t+1} || b_t), added to the raw reward the
-    policy is trained on (not to what the VAE reconstructs). Rewards transitions that teach the
-    encoder about the task, i.e. probing (ours; 0 = off, the paper's objective)."""
-    success_bonus: float = 0.0
-    """Reward bonus per step at which the env reports success, added to the raw reward the policy
-    is trained on (not to what the VAE reconstructs, nor to logged returns). Meta-World's reach
-    reward is still ~92-100% of its maximum 5-7 cm from the goal, where success (<= 5 cm) is not
-    reached, so the reward alone barely tells a policy parked there to go on; the bonus makes the
-    success region pay (ours; 0 = off, the paper's and Meta-World's reward; on ML1 reach it did
-    not raise mean-action success, docs/benchmarks.md)."""
-    target_distance_coef: float = 0.0
-    """Reward penalty per metre of Meta-World's info["obj_to_target"] (the distance of what the
-    task moves to the goal: the gripper for reach, the object otherwise), per step, on the raw
-    reward the policy is trained on (not what the VAE reconstructs, nor logged returns). Reach's
-    reward is flat inside the 5 cm success ball, and so is the success bonus: nothing in either
-    pulls a hand that sits at the ball's edge to its centre, and a mean action parked at the
-    edge misses half the time. The penalty has a slope everywhere, so the policy's resting point
-    should move to where it believes the goal is. It uses the hidden goal in training only
-    (ours; 0 = off, the paper's and Meta-World's reward; on ML1 reach K = 20 lifted cfohlr's
-    mean-action train success to 83% over three seeds, docs/benchmarks.md)."""
     norm_obs: bool = True
     """Running normalisation of observations fed to the policy (VariBAD: True)."""
     norm_belief: bool = False
     """Running normalisation of the belief features (posterior mean, log-variance, mixture
-    weights) fed to the policy and critic (VariBAD: norm_latent_for_policy = True; ours: off,
-    since it did not change ML1-reach success at 1.5M steps, docs/benchmarks.md, and the
-    shipped ML10 runs were trained without it)."""
+    weights) fed to the policy and critic (VariBAD: norm_latent_for_policy = True; ours: off, the
+    setting of the shipped checkpoints; docs/method.md)."""
     norm_reward: bool = True
     """Running normalisation of rewards by the std of discounted returns (VariBAD: True)."""
 
@@ -175,21 +131,13 @@ class VAEConfig:
     """Task-encoder objective: ELBO + lambda_HCR * L_HCR + lambda_LCR * L_LCR (paper eq. 9)."""
 
     lr: float = 3e-3
-    """Adam learning rate of encoder and decoders (VariBAD: 1e-3; ours: 3e-3, which fits the
-    reward 4x better after 400 updates on logged ML1-reach meta-episodes, docs/benchmarks.md)."""
+    """Adam learning rate of encoder and decoders (VariBAD: 1e-3; ours: 3e-3, docs/method.md)."""
     kl_weight: float = 0.1
     """Weight of the KL terms of the ELBO (SDVT: 0.1)."""
     state_loss_coef: float = 1.0
     """Weight of the state reconstruction (VariBAD: 1)."""
     reward_loss_coef: float = 1.0
     """Weight of the reward reconstruction (VariBAD: 1)."""
-    task_loss_coef: float = 0.0
-    """Weight of a task decoder p(goal | z): an MLP from the sampled z_t to the task's hidden goal
-    position (standardised over the train goals; squared error summed over x, y, z), VariBAD's
-    `decode_task` option. It supervises the encoder with the goal during training only; the
-    policy never sees the goal (with model.policy_belief = "posterior+goal" it sees the decoder's
-    estimate from the belief) and evaluation runs without it (ours; 0 = off, the paper's
-    objective, which infers the goal from reward and state reconstruction alone)."""
     lambda_hcr: float = 0.1
     """Weight of the holistic (category-level) contrastive loss (paper: not given; ours)."""
     lambda_lcr: float = 0.1
@@ -205,19 +153,12 @@ class VAEConfig:
     """Meta-episodes per VAE update."""
     updates_per_iter: int = 8
     """VAE gradient steps per training iteration of n_envs meta-episodes (ours: 8 per 10k env
-    steps, VariBAD's ratio of ~5-9; 2 left the encoder under-trained, docs/benchmarks.md)."""
+    steps, VariBAD's ratio of ~5-9; docs/method.md)."""
     elbo_timesteps: int = 64
     """Latent time steps sampled per meta-episode for the ELBO and the contrastive losses (ours:
     decoding every step from every latent is quadratic in T)."""
     decode_timesteps: int = 64
     """Transitions decoded per sampled latent (ours)."""
-    norm_obs: bool = False
-    """Standardise the states the encoder and decoders read, (s - mean) / max(std, 1 cm), with
-    running statistics kept in the agent and updated after each iteration (ours; off = raw
-    states, as VariBAD). Raw, the hand moves a few cm in inputs of scale ~1, so the first layers
-    need large weights before the reward fit can resolve the goal; standardised, the offline fit
-    of benchmarks/vae_fit.py reaches a given reward error in fewer updates, but online on ML1
-    reach it did not raise success (docs/benchmarks.md). The reconstruction targets stay raw."""
 
 
 @dataclass(frozen=True)
@@ -228,23 +169,6 @@ class TrainConfig:
     """Environment steps to train for."""
     checkpoint_every: int = 10
     """Save a checkpoint every N iterations (and always at the end or on SIGINT/SIGTERM)."""
-    freeze_encoder_at: int | None = None
-    """Env steps after which the task encoder and its decoders stop training (their VAE input
-    statistics too) while PPO goes on; None: they train throughout (VariBAD). A policy reads the
-    belief through the encoder's current code, which moves with every VAE update; freezing it
-    late lets the policy learn against a fixed code (ours; a schedule, so it may change on
-    --resume; docs/benchmarks.md has what it did on ML1 reach)."""
-    anneal_action_std_from: int | None = None
-    """Env steps after which a ceiling on the policy's action std (each action dimension) falls,
-    linearly in log space, from exp(model.init_log_std) to train.final_action_std at
-    train.total_env_steps; before each iteration's rollouts the learned log std is clipped to it.
-    None: no ceiling, the std is learned throughout. PPO trains the policy it samples from, so
-    with the usual std (~0.8 of an action range of 2 on ML1 reach) the sampled policy finds the
-    goal partly by noise while the mean action, which evaluation runs, is never itself what was
-    trained; shrinking the noise late makes the two one policy (ours; a schedule, so it may
-    change on --resume; docs/benchmarks.md has what it did on ML1 reach)."""
-    final_action_std: float = 0.1
-    """Action std the ceiling of train.anneal_action_std_from reaches at train.total_env_steps (ours)."""
     torch_threads: int = 1
     """Torch threads in the main process while stepping; 1 keeps the cores for the env workers."""
     update_threads: int = 0
@@ -269,6 +193,8 @@ class Config:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    experimental: ExperimentalConfig = field(default_factory=ExperimentalConfig)
+    """Research levers, all off by default; none is the paper's method (cfohlr/experimental/)."""
 
     # Derived switches of the variant (design.md: the ablations are the same code with parts off).
     @property
@@ -320,8 +246,8 @@ def _presets() -> dict[str, Config]:
     )
     ml1 = Config(
         # One class in 1.5M steps (ours): 5 envs make 300 PPO iterations instead of 150, clip 0.2
-        # lets each move further, and 4 VAE updates per 5k steps keep the VAE schedule's ratio.
-        # On ML1 reach this lifted mean-action success (docs/benchmarks.md); ML10 keeps SDVT's.
+        # lets each move further, and 4 VAE updates per 5k steps keep the VAE schedule's ratio
+        # (docs/method.md); ML10 keeps SDVT's.
         env=EnvConfig(benchmark="ml1", ml1_class="reach-v3", n_envs=5, instances_per_category=5),
         ppo=_replace(base.ppo, minibatches=8, clip=0.2),
         vae=_replace(base.vae, updates_per_iter=4),
@@ -352,18 +278,21 @@ def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(d: dict) -> Config:
+def from_dict(d: dict[str, Any]) -> Config:
     """Inverse of to_dict; unknown keys raise ValueError (a config of a newer format)."""
 
-    def build(cls, data):
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(data) - set(names)
+    def build(cls: type, data: dict[str, Any]) -> Any:
+        if not isinstance(data, dict):
+            raise ValueError(f"{cls.__name__} must be a JSON object, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
+        hints = get_type_hints(cls)
         kwargs = {}
         for key, value in data.items():
-            sub = _NESTED.get((cls, key))
-            if sub is not None:
+            sub = hints[key]
+            if dataclasses.is_dataclass(sub):
                 kwargs[key] = build(sub, value)
             elif isinstance(value, list):
                 kwargs[key] = tuple(value)
@@ -372,12 +301,3 @@ def from_dict(d: dict) -> Config:
         return cls(**kwargs)
 
     return build(Config, d)
-
-
-_NESTED = {
-    (Config, "env"): EnvConfig,
-    (Config, "model"): ModelConfig,
-    (Config, "ppo"): PPOConfig,
-    (Config, "vae"): VAEConfig,
-    (Config, "train"): TrainConfig,
-}

@@ -1,7 +1,8 @@
 """The one acting loop: an agent (or a scripted policy) run through meta-episodes on given tasks.
 
-Evaluation, latents, counterfactual gates and the replay all call this module; nothing else
-re-implements the loop. Its step semantics are the trainer's (`Trainer.collect`):
+Training (`Trainer.collect`, through run_batch's on_step hook), evaluation, latents,
+counterfactual gates, the replay and the tests all call this module; nothing else re-implements
+the loop. One step:
     obs (raw) -> obs_rms.normalize -> agent.act(policy_obs, feat, instr) -> clip to [-1, 1] -> env
     agent.encoder_step(next_obs raw, env action, raw reward, hidden) -> the belief for t + 1
 The encoder memory runs across the rollout boundary and restarts (agent.prior) at each
@@ -9,7 +10,7 @@ meta-episode. Everything runs under torch.no_grad().
 
 Two levels:
 - `run_batch`: one meta-episode on the sampler's B envs, with a per-step hook receiving the
-  StepResult and the agent's outputs (`AgentStep`): enough for a trainer's storage.
+  StepResult and the agent's outputs (`AgentStep`): what the trainer's storage holds.
 - `run_meta_episodes`: any number of tasks, in batches of B (the last padded), recording
   success and returns per rollout and, on request, the latents and gate weights.
 
@@ -30,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cfohlr.experimental import oracle
 from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 
@@ -428,7 +430,7 @@ def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
         n_workers = cfg.env.n_workers if B >= 4 else 0
     # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
     B = math.ceil(n_tasks / math.ceil(n_tasks / B))
+    if goal_observable is None:
+        goal_observable = oracle.goal_observable(cfg.experimental.oracle)
     return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
-                   seed, hide_objects=cfg.env.hide_objects,
-                   goal_observable=cfg.env.goal_observable if goal_observable is None
-                   else goal_observable)
+                   seed, goal_observable=goal_observable)

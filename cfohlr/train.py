@@ -1,5 +1,8 @@
 """The trainer: collect meta-episodes -> VAE update -> PPO update -> log -> checkpoint.
 
+`Trainer.iteration` is Algorithm 1 of the paper, one named call per step; the acting itself is
+cfohlr.rollout's loop (the one loop every caller shares), with a hook that fills the storage.
+
 A run folder `runs/NAME/` holds the live `progress.csv`, TensorBoard events (`tb/`, when
 tensorboard is installed) and `checkpoint/`, the checkpoint folder that is replaced atomically at
 every save. SIGINT/SIGTERM finish the current iteration, save and exit cleanly; `resume=True`
@@ -26,9 +29,11 @@ from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import Config, to_dict
+from cfohlr.experimental import LEVERS, encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
-from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
+from cfohlr.rollout import AgentStep, run_batch
+from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
 
 CHECKPOINT_DIR = "checkpoint"
@@ -65,6 +70,17 @@ class TaskSampler:
 
 
 @dataclasses.dataclass
+class Collected:
+    """One iteration's meta-episodes: the tasks (B), the filled storage (T, B, ...), the
+    instruction embeddings (B, D) and the critic's value of the final state (B,)."""
+
+    tasks: list[TaskSpec]
+    storage: MetaEpisodeStorage
+    instr: torch.Tensor
+    last_value: torch.Tensor
+
+
+@dataclasses.dataclass
 class TrainState:
     iteration: int = 0
     env_steps: int = 0
@@ -83,24 +99,22 @@ class Trainer:
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise SystemExit("--device cuda was given but CUDA is not available on this machine")
-        if cfg.train.anneal_action_std_from is not None and not cfg.train.final_action_std > 0:
-            raise SystemExit(f"--train.final-action-std must be > 0 (got {cfg.train.final_action_std}); "
-                             "it is the action std the ceiling reaches at the end of training")
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         self.benchmark = benchmark or load_benchmark(cfg.env)
         self.instr, instr_dim = embed_instructions(cfg, self.benchmark.instructions)
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
-        self.sampler = sampler or Sampler.from_config(cfg.env, cfg.seed)
+        self.sampler = sampler or Sampler.from_config(
+            cfg.env, cfg.seed, goal_observable=oracle.goal_observable(cfg.experimental.oracle))
         self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
-        # The hidden goals, only as targets of the task decoder (vae.task_loss_coef).
+        # The hidden goals, only as targets of the experimental task decoder.
         self.goal_of: dict[str, torch.Tensor] = {}
-        if cfg.vae.task_loss_coef > 0:
+        if self.agent.task_decoder is not None:
             goals = torch.from_numpy(task_goals(self.benchmark.train_tasks))
             self.goal_of = {t.task_id: g for t, g in zip(self.benchmark.train_tasks, goals,
                                                          strict=True)}
-            self.agent.set_goal_stats(goals)
+            self.agent.task_decoder.set_goal_stats(goals)
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
                       "instr_dim": instr_dim, "n_components": self.n_components}
         self.ppo_opt = torch.optim.Adam(self.agent.policy_parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -121,48 +135,76 @@ class Trainer:
         else:
             (self.out / "progress.csv").unlink(missing_ok=True)
 
-    # ---------------------------------------------------------------- collection
-    @torch.no_grad()
-    def collect(self, tasks: list[TaskSpec]) -> tuple[MetaEpisodeStorage, torch.Tensor]:
-        """Run one meta-episode on each env; returns the storage and the instruction batch (B, D)."""
-        cfg, dev, agent = self.cfg, self.device, self.agent
-        B, T = cfg.env.n_envs, cfg.env.meta_episode_len
-        instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
-        storage = MetaEpisodeStorage.empty(T, B, self.sampler.obs_dim, self.sampler.act_dim,
-                                           agent.latent_feat_dim)
-        self.sampler.set_tasks(tasks)
-        obs = torch.from_numpy(self.sampler.reset()).to(dev)
-        feat, hidden = agent.prior(B)
-        for _ in range(T):
-            policy_obs = self.obs_rms.normalize(obs) if cfg.ppo.norm_obs else obs
-            action, logp, value = agent.act(policy_obs, feat, instr)
-            env_action = action.clamp(-1.0, 1.0)
-            res = self.sampler.step(env_action.cpu().numpy())
-            next_obs = torch.from_numpy(res.next_obs).to(dev)
-            reward = torch.from_numpy(res.reward).to(dev)
-            storage.insert(policy_obs=policy_obs.cpu(), prev_obs=obs.cpu(), next_obs=next_obs.cpu(),
-                           actions=action.cpu(), env_actions=env_action.cpu(), logps=logp.cpu(),
-                           values=value.cpu(), rewards=reward.cpu(),
-                           successes=torch.from_numpy(res.success),
-                           target_distances=torch.from_numpy(res.target_distance), feats=feat.cpu(),
-                           rollout_done=torch.from_numpy(res.rollout_done).float())
-            feat, hidden = agent.encoder_step(next_obs, env_action, reward.unsqueeze(-1), hidden)
-            obs = torch.from_numpy(res.obs).to(dev)
-        # The meta-episode ends in a truncation: bootstrap from the state after the last step.
-        final_obs = torch.from_numpy(res.next_obs).to(dev)
-        final_policy_obs = self.obs_rms.normalize(final_obs) if cfg.ppo.norm_obs else final_obs
-        self._last_value = agent.value(final_policy_obs, feat, instr).cpu()
-        self._last_feat = feat.cpu()
-        return storage, instr.cpu()
+    # ---------------------------------------------------------------- one iteration (Algorithm 1)
+    def iteration(self) -> dict[str, float]:
+        """Collect n_envs meta-episodes -> VAE update -> policy rewards -> GAE -> PPO update ->
+        normaliser statistics -> the progress row."""
+        t0 = time.perf_counter()
+        tasks = self.task_sampler.sample()
+        torch.set_num_threads(self.cfg.train.torch_threads)
+        batch = self.collect(tasks)
+        t_collect = time.perf_counter() - t0
+        # Updates run while the env workers idle, so they may use every core.
+        torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
+        encoder_frozen = encoder_freeze.frozen(self.cfg.experimental.encoder_freeze,
+                                               self.state.env_steps)
+        vae_metrics = self.update_vae(batch, encoder_frozen)
+        rewards = self.policy_rewards(batch.storage)
+        advantages, returns = compute_gae(rewards, batch.storage.values, batch.last_value,
+                                          self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
+        lr = self.ppo_lr()
+        ppo_metrics = self.update_policy(batch, advantages, returns, lr)
+        self.update_statistics(batch.storage, encoder_frozen)
+        elapsed = time.perf_counter() - t0
+        self.state.iteration += 1
+        self.state.env_steps += batch.storage.rewards.numel()
+        self.state.wall_time_s += elapsed
+        return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
 
-    @staticmethod
-    def _target_distances(storage: MetaEpisodeStorage) -> torch.Tensor:
-        """(T, B) metres of info["obj_to_target"], for ppo.target_distance_coef."""
-        d = storage.target_distances
-        if torch.isnan(d).any():
-            raise ValueError("ppo.target_distance_coef > 0, but an env of this benchmark does not "
-                             "report info['obj_to_target']; set --ppo.target-distance-coef 0")
-        return d
+    @torch.no_grad()
+    def collect(self, tasks: list[TaskSpec]) -> Collected:
+        """One meta-episode on each env through the acting loop (cfohlr.rollout), filling the
+        storage step by step, and the value of the state after the last step (the meta-episode
+        ends in a truncation, so it is bootstrapped)."""
+        cfg, dev, agent = self.cfg, self.device, self.agent
+        instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
+        storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
+                                           self.sampler.obs_dim, self.sampler.act_dim,
+                                           agent.latent_feat_dim)
+
+        def fill(res: StepResult, step: AgentStep) -> None:
+            storage.insert(policy_obs=step.policy_obs.cpu(), prev_obs=step.obs.cpu(),
+                           next_obs=torch.from_numpy(res.next_obs), actions=step.action.cpu(),
+                           env_actions=step.env_action.cpu(), logps=step.logp.cpu(),
+                           values=step.value.cpu(), rewards=torch.from_numpy(res.reward),
+                           successes=torch.from_numpy(res.success), feats=step.feat.cpu(),
+                           rollout_done=torch.from_numpy(res.rollout_done).float())
+
+        obs_rms = self.obs_rms if cfg.ppo.norm_obs else None
+        out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill)
+        final_obs = obs_rms.normalize(out.final_obs) if obs_rms is not None else out.final_obs
+        last_value = agent.value(final_obs, out.final_feat, instr).cpu()
+        return Collected(tasks, storage, instr.cpu(), last_value)
+
+    def update_vae(self, batch: Collected, encoder_frozen: bool) -> dict[str, float]:
+        """Add the batch to the VAE buffer and take the VAE's gradient steps (frozen: only
+        measure the losses on one batch, so the curves go on)."""
+        tasks = batch.tasks
+        category = torch.tensor([t.category_index for t in tasks])
+        task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
+        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks]) if self.goal_of
+                     else None)
+        s = batch.storage
+        self.vae_buffer.add(s.prev_obs, s.env_actions, s.rewards, s.next_obs, s.rollout_done,
+                            category, task_id, task_goal)
+        return vae_update(self.agent, self.vae_opt, self.vae_buffer, self.cfg,
+                          generator=self.generator, device=self.device, train=not encoder_frozen)
+
+    def policy_rewards(self, storage: MetaEpisodeStorage) -> torch.Tensor:
+        """(T, B) rewards PPO trains on: the env's, scaled by the running return std."""
+        if self.cfg.ppo.norm_reward:
+            return self.reward_scaler.scale_meta_episode(storage.rewards)
+        return storage.rewards
 
     def ppo_lr(self) -> float:
         """The PPO learning rate for the iteration that starts at self.state.env_steps."""
@@ -172,91 +214,37 @@ class Trainer:
         frac_left = 1.0 - self.state.env_steps / max(cfg.train.total_env_steps, 1)
         return cfg.ppo.lr * max(frac_left, 0.0)
 
-    def action_log_std_ceiling(self) -> float | None:
-        """Ceiling on the policy's log std for the iteration that starts at self.state.env_steps
-        (train.anneal_action_std_from); None when there is none yet."""
-        cfg = self.cfg
-        start, end = cfg.train.anneal_action_std_from, cfg.train.total_env_steps
-        if start is None or self.state.env_steps < start:
-            return None
-        frac = min((self.state.env_steps - start) / max(end - start, 1), 1.0)
-        hi, lo = cfg.model.init_log_std, math.log(cfg.train.final_action_std)
-        return hi + frac * (lo - hi)
-
-    # ---------------------------------------------------------------- one iteration
-    def iteration(self) -> dict[str, float]:
-        cfg = self.cfg
-        t0 = time.perf_counter()
-        tasks = self.task_sampler.sample()
-        ceiling = self.action_log_std_ceiling()
-        if ceiling is not None:
-            # A projection, not a loss: the rollouts below and PPO's old log-probs use the clipped std.
-            with torch.no_grad():
-                self.agent.log_std.clamp_(max=ceiling)
-        torch.set_num_threads(cfg.train.torch_threads)
-        storage, instr = self.collect(tasks)
-        t_collect = time.perf_counter() - t0
-        # Updates run while the env workers idle, so they may use every core.
-        torch.set_num_threads(cfg.train.update_threads or os.cpu_count() or 1)
-
-        category = torch.tensor([t.category_index for t in tasks])
-        task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
-        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks]) if self.goal_of
-                     else None)
-        self.vae_buffer.add(storage.prev_obs, storage.env_actions, storage.rewards, storage.next_obs,
-                            storage.rollout_done, category, task_id, task_goal)
-        encoder_frozen = (cfg.train.freeze_encoder_at is not None
-                          and self.state.env_steps >= cfg.train.freeze_encoder_at)
-        # Frozen, the losses are still measured (one batch, no step) so the curves go on.
-        vae_metrics = vae_update(self.agent, self.vae_opt, self.vae_buffer, cfg.vae, cfg.use_hlc,
-                                 generator=self.generator, device=self.device,
-                                 train=not encoder_frozen)
-
-        lr = self.ppo_lr()
+    def update_policy(self, batch: Collected, advantages: torch.Tensor, returns: torch.Tensor,
+                      lr: float) -> dict[str, float]:
+        """PPO epochs over the flattened (T * B) batch."""
         for group in self.ppo_opt.param_groups:
             group["lr"] = lr
-
-        rewards = storage.rewards
-        info_gain = None
-        if cfg.ppo.info_gain_coef:
-            # The belief after transition t is the feature the next action was taken under.
-            after = torch.cat([storage.feats[1:], self._last_feat.unsqueeze(0)])
-            with torch.no_grad():
-                info_gain = self.agent.belief_change(storage.feats, after)          # (T, B)
-            rewards = rewards + cfg.ppo.info_gain_coef * info_gain
-        if cfg.ppo.success_bonus:
-            rewards = rewards + cfg.ppo.success_bonus * storage.successes
-        if cfg.ppo.target_distance_coef:
-            rewards = rewards - cfg.ppo.target_distance_coef * self._target_distances(storage)
-        if cfg.ppo.norm_reward:
-            rewards = self.reward_scaler.scale_meta_episode(rewards)
-        adv, returns = compute_gae(rewards, storage.values, self._last_value, cfg.ppo.gamma,
-                                   cfg.ppo.gae_lambda)
-        T, B = rewards.shape
-        dev = self.device
-        batch = PPOBatch(
-            obs=storage.policy_obs.reshape(T * B, -1).to(dev),
-            feat=storage.feats.reshape(T * B, -1).to(dev),
-            instr=instr.unsqueeze(0).expand(T, B, -1).reshape(T * B, -1).to(dev),
-            actions=storage.actions.reshape(T * B, -1).to(dev),
-            old_logp=storage.logps.reshape(-1).to(dev), old_value=storage.values.reshape(-1).to(dev),
-            advantages=adv.reshape(-1).to(dev), returns=returns.reshape(-1).to(dev))
+        s, dev = batch.storage, self.device
+        T, B = s.rewards.shape
+        flat = PPOBatch(
+            obs=s.policy_obs.reshape(T * B, -1).to(dev), feat=s.feats.reshape(T * B, -1).to(dev),
+            instr=batch.instr.unsqueeze(0).expand(T, B, -1).reshape(T * B, -1).to(dev),
+            actions=s.actions.reshape(T * B, -1).to(dev), old_logp=s.logps.reshape(-1).to(dev),
+            old_value=s.values.reshape(-1).to(dev), advantages=advantages.reshape(-1).to(dev),
+            returns=returns.reshape(-1).to(dev))
         self.agent.train()
-        ppo_metrics = ppo_update(self.agent, self.ppo_opt, batch, cfg.ppo, generator=self.generator)
-        if cfg.ppo.norm_obs:
-            # After the update: the policy acted on the old statistics during this iteration.
-            self.obs_rms.update(storage.prev_obs)
-        self.agent.update_belief_stats(storage.feats)  # likewise after the update
-        if not encoder_frozen:
-            self.agent.update_vae_obs_stats(storage.next_obs)  # the encoder read these raw
+        return ppo_update(self.agent, self.ppo_opt, flat, self.cfg.ppo, generator=self.generator)
 
-        elapsed = time.perf_counter() - t0
-        self.state.iteration += 1
-        self.state.env_steps += T * B
-        self.state.wall_time_s += elapsed
-        H, n_roll = cfg.env.horizon, cfg.env.n_roll
-        succ = storage.successes.reshape(n_roll, H, B).amax(1)  # (n_roll, B): any step succeeded
-        ret = storage.rewards.reshape(n_roll, H, B).sum(1)
+    def update_statistics(self, storage: MetaEpisodeStorage, encoder_frozen: bool) -> None:
+        """Fold this iteration into the normalisers, after the updates: the policy acted on the
+        old statistics during it."""
+        if self.cfg.ppo.norm_obs:
+            self.obs_rms.update(storage.prev_obs)
+        self.agent.update_belief_stats(storage.feats)
+
+    def progress_row(self, batch: Collected, elapsed: float, t_collect: float, lr: float,
+                     ppo_metrics: dict[str, float], vae_metrics: dict[str, float]
+                     ) -> dict[str, float]:
+        """One progress.csv row: budget, speed, success and return per rollout, losses."""
+        s, n_roll, H = batch.storage, self.cfg.env.n_roll, self.cfg.env.horizon
+        T, B = s.rewards.shape
+        succ = s.successes.reshape(n_roll, H, B).amax(1)  # (n_roll, B): any step succeeded
+        ret = s.rewards.reshape(n_roll, H, B).sum(1)
         row: dict[str, float] = {"iteration": self.state.iteration, "env_steps": self.state.env_steps,
                                  "wall_time_s": round(self.state.wall_time_s, 2),
                                  "steps_per_s": T * B / elapsed, "collect_steps_per_s": T * B / t_collect}
@@ -267,10 +255,8 @@ class Trainer:
         row |= {f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics
         row["ppo/lr"] = lr
         row["action_std"] = float(self.agent.log_std.detach().exp().mean())
-        if info_gain is not None:
-            row["info_gain"] = float(info_gain.sum(0).mean())  # nats per meta-episode
         with torch.no_grad():
-            gates = self.agent.gate_weights(instr.to(dev))
+            gates = self.agent.gate_weights(batch.instr.to(self.device))
         if gates is not None:
             row["gate_entropy"] = float(-(gates * gates.clamp_min(1e-12).log()).sum(-1).mean())
         return row
@@ -354,9 +340,11 @@ class Trainer:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
         if to_dict(ck.cfg) != to_dict(self.cfg):
             changed = _config_diff(ck.cfg, self.cfg)
-            if any(not k.startswith("train.") and k != "device" for k in changed):
+            free = ("train.", "device", *(f"experimental.{m.NAME}" for m in LEVERS
+                                          if getattr(m, "CHANGEABLE_ON_RESUME", False)))
+            if any(not k.startswith(free) for k in changed):
                 raise SystemExit(f"--resume: the config differs from the checkpoint's in {changed}; "
-                                 "only train.* and device may change on resume")
+                                 "only train.*, device and schedules may change on resume")
         self.agent.load_state_dict(ck.agent.state_dict())
         self.obs_rms.load_state_dict(ck.obs_rms.state_dict())
         self.reward_scaler.load_state_dict(ck.reward_scaler.state_dict())

@@ -14,26 +14,27 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import preset
+from cfohlr.experimental import task_decoder
 from cfohlr.models.factory import build_modules
 
 SIZES = {"obs_dim": 39, "act_dim": 4, "instr_dim": 8, "n_components": 3}
 
 
-def make(variant: str = "cfohlr", policy_belief: str = "posterior"):
+def make(variant: str = "cfohlr", task_decoder_coef: float = 0.0):
     cfg = dataclasses.replace(preset("smoke"), variant=variant)
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, policy_belief=policy_belief))
-    # The belief and VAE-state normalisers on, so that their statistics make the round trip too.
+    # The belief normaliser on, so that its statistics make the round trip too.
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=True),
-                              vae=dataclasses.replace(cfg.vae, norm_obs=True))
-    if policy_belief == "posterior+goal":  # reads the task decoder
-        cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, task_loss_coef=1.0))
+                              experimental=dataclasses.replace(
+                                  cfg.experimental,
+                                  task_decoder=task_decoder.Settings(task_decoder_coef)))
     torch.manual_seed(0)
     sizes = dict(SIZES, instr_dim=SIZES["instr_dim"] if cfg.use_language else 0,
                  n_components=cfg.n_components_for(SIZES["n_components"]))
     agent, obs_rms, scaler = build_modules(cfg, **sizes)
     obs_rms.update(torch.randn(50, 39) * 3 + 1)  # non-trivial statistics must survive the trip
     agent.update_belief_stats(torch.randn(50, agent.latent_feat_dim) * 0.3 + 0.5)
-    agent.update_vae_obs_stats(torch.randn(50, 39) * 0.1 + 0.6)
+    if agent.task_decoder is not None:
+        agent.task_decoder.set_goal_stats(torch.randn(10, 3) * 0.1 + 0.5)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": 0, "iteration": 3,
             "env_steps": 960, "wall_time_s": 1.0}
     return cfg, meta, agent, obs_rms, scaler
@@ -50,11 +51,10 @@ def actions_of(agent, obs_rms, cfg, instr_dim):
     return a, v
 
 
-@pytest.mark.parametrize("variant, policy_belief", [
-    ("cfohlr", "posterior"), ("varibad", "posterior"), ("no_c2f", "posterior"),
-    ("varibad", "posterior+gru"), ("cfohlr", "posterior+goal")])
-def test_save_load_gives_identical_actions(tmp_path, variant, policy_belief):
-    cfg, meta, agent, obs_rms, scaler = make(variant, policy_belief)
+@pytest.mark.parametrize("variant, task_decoder_coef", [
+    ("cfohlr", 0.0), ("varibad", 0.0), ("no_c2f", 0.0), ("cfohlr", 1.0)])
+def test_save_load_gives_identical_actions(tmp_path, variant, task_decoder_coef):
+    cfg, meta, agent, obs_rms, scaler = make(variant, task_decoder_coef)
     ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg == cfg and ck.meta["env_steps"] == 960
@@ -64,73 +64,63 @@ def test_save_load_gives_identical_actions(tmp_path, variant, policy_belief):
     assert torch.equal(a0, a1) and torch.equal(v0, v1)
     assert torch.equal(ck.obs_rms.mean, obs_rms.mean)
     assert torch.equal(ck.agent.belief_rms.mean, agent.belief_rms.mean)
-    assert torch.equal(ck.agent.vae_obs_rms.var, agent.vae_obs_rms.var)
+    if agent.task_decoder is not None:
+        assert torch.equal(ck.agent.task_decoder.goal_std, agent.task_decoder.goal_std)
 
 
-def test_checkpoint_from_before_belief_normalisation_loads_without_it(tmp_path):
-    """config.json without ppo.norm_belief, env.hide_objects and env.goal_observable (checkpoints
-    shipped before the options) loads with them off."""
-    cfg, meta, agent, obs_rms, scaler = make("varibad")
-    old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False),
-                                  vae=dataclasses.replace(cfg.vae, norm_obs=False))
+def _rewrite_config(folder, edit) -> None:
+    data = json.loads((folder / "config.json").read_text())
+    edit(data)
+    (folder / "config.json").write_text(json.dumps(data))
+
+
+def test_checkpoint_from_before_the_redesign_loads(tmp_path):
+    """A config.json of the old layout (no ppo.norm_belief; the levers in their old sections,
+    the deleted ones off; tensor names before the task decoder moved) loads as it was trained."""
+    cfg, meta, agent, obs_rms, scaler = make("varibad", task_decoder_coef=2.0)
+    old_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=False))
     torch.manual_seed(0)
     old_agent, _, _ = build_modules(old_cfg, **{k: meta[k] for k in SIZES})
-    assert old_agent.belief_rms is None
+    old_agent.task_decoder.set_goal_stats(torch.randn(10, 3) * 0.1 + 0.5)
     ckpt_io.save(tmp_path / "ck", old_cfg, meta, old_agent, obs_rms, scaler)
-    data = json.loads((tmp_path / "ck" / "config.json").read_text())
-    del data["ppo"]["norm_belief"]
-    del data["env"]["hide_objects"]
-    del data["env"]["goal_observable"]
-    del data["vae"]["norm_obs"]
-    (tmp_path / "ck" / "config.json").write_text(json.dumps(data))
+
+    def old_layout(data):
+        del data["ppo"]["norm_belief"]
+        del data["experimental"]
+        data["env"] |= {"hide_objects": False, "goal_observable": False}
+        data["vae"] |= {"norm_obs": False, "task_loss_coef": 2.0}
+        data["model"] |= {"policy_belief": "posterior", "reward_decoder_input": "transition"}
+        data["ppo"] |= {"info_gain_coef": 0.0, "success_bonus": 0.0, "target_distance_coef": 0.0}
+        data["train"] |= {"freeze_encoder_at": 1000, "anneal_action_std_from": None,
+                          "final_action_std": 0.1}
+
+    _rewrite_config(tmp_path / "ck", old_layout)
+    from safetensors.torch import load_file, save_file
+
+    tensors = load_file(tmp_path / "ck" / "model.safetensors")
+    renamed = {k.replace("agent.task_decoder.goal_", "agent.goal_")
+               .replace("agent.task_decoder.net.layers.", "agent.task_decoder.layers."): v
+               for k, v in tensors.items()}
+    assert renamed.keys() != tensors.keys()
+    save_file(renamed, tmp_path / "ck" / "model.safetensors")
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
-    assert ck.cfg.env.hide_objects is False and ck.cfg.env.goal_observable is False
-    assert ck.cfg.vae.norm_obs is False and ck.agent.vae_obs_rms is None
+    assert ck.cfg.experimental.task_decoder.coef == 2.0
+    assert ck.cfg.experimental.encoder_freeze.at_env_steps == 1000
+    assert ck.cfg.experimental.oracle.goal_observable is False
+    assert torch.equal(ck.agent.task_decoder.goal_mean, old_agent.task_decoder.goal_mean)
     a0, _ = actions_of(old_agent.eval(), obs_rms, old_cfg, 0)
     a1, _ = actions_of(ck.agent, ck.obs_rms, old_cfg, 0)
     assert torch.equal(a0, a1)
 
 
-def test_vae_state_normalisation_is_what_the_encoder_and_decoders_read():
-    """With vae.norm_obs the encoder reads (s - mean) / max(std, 1 cm), the decoders too, and
-    the reward and state targets stay raw: the same agent without the statistics, fed the
-    standardised states by hand, gives the same beliefs and losses."""
-    from cfohlr.models.agent import VAEBatch
-
+def test_checkpoint_trained_with_a_deleted_lever_is_refused_in_one_line(tmp_path):
     cfg, meta, agent, obs_rms, scaler = make("varibad")
-    off = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, norm_obs=False))
-    torch.manual_seed(0)
-    plain, _, _ = build_modules(off, **{k: meta[k] for k in SIZES})
-    plain.load_state_dict({k: v for k, v in agent.state_dict().items()
-                           if not k.startswith("vae_obs_rms.")})
-    rms = agent.vae_obs_rms
-    std = (rms.var + 1e-8).sqrt().clamp_min(0.01).float()
-    by_hand = lambda s: ((s - rms.mean.float()) / std).clamp(-10, 10)  # noqa: E731
-    g = torch.Generator().manual_seed(2)
-    T, B = 6, 3
-    obs = torch.randn(T, B, 39, generator=g) * 0.1 + 0.6
-    nxt = torch.randn(T, B, 39, generator=g) * 0.1 + 0.6
-    act, rew = torch.rand(T, B, 4, generator=g) * 2 - 1, torch.rand(T, B, 1, generator=g) * 10
-    with torch.no_grad():
-        f_norm, _ = agent.encode_sequence(nxt, act, rew)
-        f_hand, _ = plain.encode_sequence(by_hand(nxt), act, rew)
-        f_raw, _ = plain.encode_sequence(nxt, act, rew)
-    torch.testing.assert_close(f_norm, f_hand)
-    assert not torch.allclose(f_norm, f_raw)
-    step_feat, _ = agent.encoder_step(nxt[0], act[0], rew[0], agent.prior(B)[1])
-    torch.testing.assert_close(step_feat, f_norm[1])
-    batch = dict(actions=act, rewards=rew, rollout_done=torch.zeros(T, B, dtype=torch.bool),
-                 category=torch.zeros(B, dtype=torch.long), task_id=torch.arange(B))
-    torch.manual_seed(5)
-    _, m_norm = agent.vae_loss(VAEBatch(prev_obs=obs, next_obs=nxt, **batch), cfg.vae, False)
-    # plain fed the standardised states by hand (so its state targets are standardised too)
-    hand_batch = VAEBatch(prev_obs=by_hand(obs), next_obs=by_hand(nxt), **batch)
-    torch.manual_seed(5)
-    _, m_hand = plain.vae_loss(hand_batch, off.vae, False)
-    assert m_norm["reward_loss"] == pytest.approx(m_hand["reward_loss"], rel=1e-5)
-    assert m_norm["kl_z"] == pytest.approx(m_hand["kl_z"], rel=1e-5)
-    assert m_norm["state_loss"] != pytest.approx(m_hand["state_loss"], rel=1e-3)  # raw targets
+    ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
+    _rewrite_config(tmp_path / "ck", lambda d: d["ppo"].update(target_distance_coef=20.0))
+    with pytest.raises(ckpt_io.CheckpointError, match="target_distance_coef") as e:
+        ckpt_io.load(tmp_path / "ck")
+    assert "\n" not in str(e.value) and "removed" in str(e.value)
 
 
 def test_belief_normalisation_is_what_the_policy_sees():
@@ -252,27 +242,3 @@ def test_training_with_belief_normalisation_saves_its_statistics(tmp_path):
     assert float(ck.agent.belief_rms.var.min()) < 1.0  # real statistics, not the initial ones
 
 
-def test_training_with_hidden_objects_never_sees_them(tmp_path):
-    """With env.hide_objects the trainer's observations (hence the saved obs statistics) have
-    zero object columns, and the checkpoint evaluates with the objects hidden too. With
-    vae.norm_obs the trainer folds every next state into the agent's VAE statistics."""
-    from cfohlr.config import TrainConfig
-    from cfohlr.rollout import open_sampler
-    from cfohlr.tasks.sampler import OBJECT_COLUMNS
-    from cfohlr.train import Trainer
-
-    base = preset("smoke")
-    cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, hide_objects=True),
-                              vae=dataclasses.replace(base.vae, norm_obs=True),
-                              train=TrainConfig(total_env_steps=base.steps_per_iter))
-    Trainer(cfg, tmp_path / "run", quiet=True).run()
-    ck = ckpt_io.load(tmp_path / "run")
-    assert ck.cfg.env.hide_objects
-    mean, var = ck.obs_rms.mean, ck.obs_rms.var
-    assert torch.all(mean[OBJECT_COLUMNS] == 0) and torch.all(var[OBJECT_COLUMNS] < 1e-6)
-    assert float(var[:3].min()) > 1e-6  # the hand moved
-    with open_sampler(ck.cfg, 1) as s:
-        assert s.hide_objects
-    vae_rms = ck.agent.vae_obs_rms
-    assert round(float(vae_rms.count)) == cfg.env.n_envs * cfg.env.meta_episode_len
-    assert torch.all(vae_rms.mean[OBJECT_COLUMNS] == 0) and float(vae_rms.var[:3].min()) > 1e-6

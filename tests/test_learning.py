@@ -11,9 +11,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
 
 from cfohlr.config import EnvConfig, PPOConfig, TrainConfig, preset
+from cfohlr.rollout import run_meta_episodes
 from cfohlr.tasks import Benchmark, StepResult, TaskSpec
 from cfohlr.train import Trainer
 
@@ -44,7 +44,7 @@ class GoalBandit:
         full = np.full(self.n_envs, True)
         return StepResult(obs=obs, next_obs=obs.copy(), reward=(1.0 - err).astype(np.float32),
                           success=(err < 0.25).astype(np.float32),
-                          target_distance=err.astype(np.float32), rollout_done=full & done,
+                          rollout_done=full & done,
                           meta_done=full & (self.t == self.horizon * self.n_roll), rollout_index=rollout)
 
     def close(self):
@@ -56,25 +56,12 @@ def bandit_benchmark(n: int) -> Benchmark:
     return Benchmark("goal-bandit", ("goal-bandit",), (), tasks, ())
 
 
-@torch.no_grad()
 def mean_action_success(trainer: Trainer, n_envs: int) -> np.ndarray:
     """Success per rollout (n_roll,) with mean actions over both goals."""
-    agent, sampler, cfg = trainer.agent, trainer.sampler, trainer.cfg
-    tasks = list(bandit_benchmark(n_envs).train_tasks)
-    sampler.set_tasks(tasks)
-    obs = torch.from_numpy(sampler.reset())
-    instr = torch.stack([trainer.instr[t.category] for t in tasks])
-    feat, hidden = agent.prior(n_envs)
-    succ = np.zeros((cfg.env.n_roll, n_envs))
-    for _ in range(cfg.env.meta_episode_len):
-        action, _, _ = agent.act(trainer.obs_rms.normalize(obs), feat, instr, deterministic=True)
-        action = action.clamp(-1, 1)
-        res = sampler.step(action.numpy())
-        succ[res.rollout_index] = np.maximum(succ[res.rollout_index], res.success)
-        feat, hidden = agent.encoder_step(torch.from_numpy(res.next_obs), action,
-                                          torch.from_numpy(res.reward).unsqueeze(-1), hidden)
-        obs = torch.from_numpy(res.obs)
-    return succ.mean(1)
+    tasks = bandit_benchmark(n_envs).train_tasks
+    res = run_meta_episodes(trainer.agent, tasks, trainer.sampler, trainer.instr, trainer.obs_rms,
+                            deterministic=True)
+    return res.success.mean(0)
 
 
 @pytest.mark.parametrize("variant", ["varibad", "cfohlr"])

@@ -10,8 +10,10 @@ import torch
 import torch.nn.functional as F
 from torch.distributions import Normal, kl_divergence
 
+from cfohlr.algo.vae_update import VAEBatch, vae_loss
 from cfohlr.config import VARIANTS, Config, preset
-from cfohlr.models import Agent, VAEBatch
+from cfohlr.experimental import task_decoder
+from cfohlr.models import Agent
 from cfohlr.models.contrastive import holistic_contrastive_loss, local_contrastive_loss
 from cfohlr.models.decoder import MixturePrior, categorical_kl_uniform, gaussian_kl
 from cfohlr.models.experts import InstructionGate, SkillExperts, StackedLinear, mixture_of_experts
@@ -30,13 +32,17 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def small_cfg(variant: str = "cfohlr", **vae) -> Config:
+def small_cfg(variant: str = "cfohlr", task_decoder_coef: float = 0.0, **vae) -> Config:
     base = preset("smoke")
-    return dataclasses.replace(base, variant=variant, vae=dataclasses.replace(base.vae, **vae))
+    return dataclasses.replace(
+        base, variant=variant, vae=dataclasses.replace(base.vae, **vae),
+        experimental=dataclasses.replace(base.experimental,
+                                         task_decoder=task_decoder.Settings(task_decoder_coef)))
 
 
-def make_agent(variant: str = "cfohlr", n_components: int = 3, seed: int = 0, **vae) -> Agent:
-    cfg = small_cfg(variant, **vae)
+def make_agent(variant: str = "cfohlr", n_components: int = 3, seed: int = 0,
+               task_decoder_coef: float = 0.0, **vae) -> Agent:
+    cfg = small_cfg(variant, task_decoder_coef, **vae)
     torch.manual_seed(seed)
     return Agent(cfg, OBS, ACT, INSTR, n_components if cfg.use_mixture else 1)
 
@@ -75,7 +81,7 @@ def test_variant_builds_acts_and_trains(variant: str) -> None:
     gate = agent.gate_weights(instr)
     assert (gate is None) == (not cfg.use_c2f)
 
-    loss, metrics = agent.vae_loss(make_batch(), cfg.vae, cfg.use_hlc)
+    loss, metrics = vae_loss(agent, make_batch(), cfg)
     loss.backward()
     assert set(metrics) == {"reward_loss", "state_loss", "kl_z", "kl_y", "hcr", "lcr", "total"}
     assert all(math.isfinite(x) for x in metrics.values())
@@ -171,98 +177,6 @@ def test_decode_pairs_equals_decoding_each_pair() -> None:
             torch.testing.assert_close(out[m, d], dec(z[m], obs[j], act[j]))
 
 
-def test_reward_decoder_on_the_next_state_reads_s_next_only() -> None:
-    """model.reward_decoder_input = "next_state" (VariBAD's): r_hat = f(s_{t+1}, z), no action
-    input; with the z weights zeroed, reward_loss is the squared error of f(s_{t+1}) over every
-    step (a hand computation), not of f(s_t)."""
-    base = small_cfg("varibad", elbo_timesteps=100, decode_timesteps=100)
-    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
-                                                              reward_decoder_input="next_state"))
-    torch.manual_seed(0)
-    agent = Agent(cfg, OBS, ACT, INSTR, 1)
-    dec = agent.reward_decoder
-    assert dec.action_embed is None
-    assert dec.first.in_features == cfg.model.latent_dim + cfg.model.state_embed_dim
-    with torch.no_grad():
-        dec.first.weight[:, : cfg.model.latent_dim] = 0.0
-    batch = make_batch(t=9)
-    _, metrics = agent.vae_loss(batch, cfg.vae, False)
-    z0 = torch.zeros(cfg.model.latent_dim)
-    with torch.no_grad():
-        on_next = (dec(z0, batch.next_obs, None) - batch.rewards).pow(2).mean()
-        on_prev = (dec(z0, batch.prev_obs, None) - batch.rewards).pow(2).mean()
-    assert metrics["reward_loss"] == pytest.approx(float(on_next), rel=1e-5)
-    assert float(on_next) != pytest.approx(float(on_prev), rel=1e-3)
-
-
-def agent_reading(variant: str, policy_belief: str, **vae) -> Agent:
-    base = small_cfg(variant, **vae)
-    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model,
-                                                              policy_belief=policy_belief))
-    torch.manual_seed(0)
-    return Agent(cfg, OBS, ACT, INSTR, 3 if cfg.use_mixture else 1)
-
-
-def check_appended_belief_part(agent: Agent, feat: torch.Tensor, batch: VAEBatch, width: int) -> None:
-    """The last `width` belief values: the same from encoder_step as from encode_sequence, the
-    action depends on them, and no policy gradient reaches the VAE."""
-    step_feat, _ = agent.encoder_step(batch.next_obs[0], batch.actions[0], batch.rewards[0],
-                                      agent.prior(4)[1])
-    torch.testing.assert_close(step_feat, feat[1])
-    with torch.no_grad():  # cfohlr's hypernetwork starts independent of the belief
-        for p in agent.policy_parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    obs, instr = torch.randn(4, OBS), torch.randn(4, INSTR)
-    f = feat[3].detach().clone()
-    a0, _, _ = agent.act(obs, f, instr, deterministic=True)
-    f2 = f.clone()
-    f2[:, -width:] += 0.5
-    a1, _, _ = agent.act(obs, f2, instr, deterministic=True)
-    assert not torch.allclose(a0, a1)
-    agent.zero_grad()
-    a, _, _ = agent.act(obs, feat[3], instr, deterministic=True)
-    a.sum().backward()
-    assert all(p.grad is None for p in agent.vae_parameters())
-
-
-@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
-def test_policy_can_read_the_gru_state_too(variant: str) -> None:
-    """model.policy_belief = "posterior+gru": the belief features are [posterior moments, GRU
-    state] (the posterior mean still first), the policy's action depends on the GRU part, and
-    no policy gradient reaches the encoder."""
-    agent = agent_reading(variant, "posterior+gru")
-    plain = make_agent(variant)
-    H = agent.encoder.gru.hidden_size
-    assert agent.latent_feat_dim == plain.latent_feat_dim + H
-    batch = make_batch(t=6)
-    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
-    torch.testing.assert_close(feat[..., -H:], hs)
-    torch.testing.assert_close(feat[..., : plain.latent_feat_dim],
-                               agent.encoder.features(agent.encoder.posterior(hs)))
-    check_appended_belief_part(agent, feat, batch, H)
-
-
-@pytest.mark.parametrize("variant", ["varibad", "cfohlr"])
-def test_policy_can_read_the_decoded_goal(variant: str) -> None:
-    """model.policy_belief = "posterior+goal": the belief features are [posterior moments, task
-    decoder at the posterior mean] (standardised goal units), the action depends on that part,
-    and neither the policy loss nor the decoded goal sends gradient into the VAE."""
-    agent = agent_reading(variant, "posterior+goal", task_loss_coef=1.0)
-    plain = make_agent(variant)
-    assert agent.latent_feat_dim == plain.latent_feat_dim + 3
-    batch = make_batch(t=6)
-    feat, hs = agent.encode_sequence(batch.next_obs, batch.actions, batch.rewards)
-    post = agent.encoder.posterior(hs)
-    torch.testing.assert_close(feat[..., : plain.latent_feat_dim], agent.encoder.features(post))
-    torch.testing.assert_close(feat[..., -3:], agent.task_decoder(agent.encoder.moments(post)[0]))
-    check_appended_belief_part(agent, feat, batch, 3)
-
-
-def test_decoded_goal_belief_needs_a_task_decoder() -> None:
-    with pytest.raises(ValueError, match="task-loss-coef"):
-        agent_reading("cfohlr", "posterior+goal")
-
-
 # ---------------------------------------------------------------- KL terms
 
 
@@ -300,7 +214,7 @@ def test_prior_k1_is_standard_normal_and_mixture_is_learned() -> None:
 def test_vae_kl_metrics_match_closed_form() -> None:
     agent = make_agent("gmvae", n_components=3, elbo_timesteps=100)  # every latent step
     batch = make_batch(t=6)
-    _, metrics = agent.vae_loss(batch, small_cfg("gmvae", elbo_timesteps=100).vae, False)
+    _, metrics = vae_loss(agent, batch, small_cfg("gmvae", elbo_timesteps=100))
     with torch.no_grad():
         post = agent.encoder.posterior(agent.encode_sequence(batch.next_obs, batch.actions,
                                                              batch.rewards)[1])
@@ -318,21 +232,22 @@ def test_hlc_switch_adds_weighted_contrastive_terms() -> None:
     agent = make_agent()
     batch = make_batch()
     torch.manual_seed(3)
-    loss_on, m_on = agent.vae_loss(batch, cfg.vae, True)
+    loss_on, m_on = vae_loss(agent, batch, cfg)
     torch.manual_seed(3)
-    loss_off, m_off = agent.vae_loss(batch, cfg.vae, False)
+    loss_off, m_off = vae_loss(agent, batch, dataclasses.replace(cfg, variant="no_hlc"))
     assert m_on["hcr"] == pytest.approx(m_off["hcr"]) and m_on["lcr"] == pytest.approx(m_off["lcr"])
     extra = cfg.vae.lambda_hcr * m_on["hcr"] + cfg.vae.lambda_lcr * m_on["lcr"]
     assert float((loss_on - loss_off).detach()) == pytest.approx(extra, rel=1e-4, abs=1e-6)
 
 
-def fit_vae(agent: Agent, batch: VAEBatch, vae_cfg, steps: int, metric: str
+def fit_vae(agent: Agent, batch: VAEBatch, cfg: Config, steps: int, metric: str
             ) -> tuple[float, float]:
-    """Adam (3e-3) on one batch: (first, last) value of a vae_loss metric."""
+    """Adam (3e-3) on one batch: (first, last) value of a vae_loss metric (cfg without HLC)."""
+    assert not cfg.use_hlc
     opt = torch.optim.Adam(agent.vae_parameters(), lr=3e-3)
     first = None
     for _ in range(steps):
-        loss, metrics = agent.vae_loss(batch, vae_cfg, False)
+        loss, metrics = vae_loss(agent, batch, cfg)
         first = first if first is not None else metrics[metric]
         opt.zero_grad()
         loss.backward()
@@ -344,7 +259,7 @@ def test_vae_loss_decreases_with_training() -> None:
     cfg = small_cfg("varibad", elbo_timesteps=100, decode_timesteps=100)
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
-    first, last = fit_vae(agent, make_batch(t=8), cfg.vae, 40, "reward_loss")
+    first, last = fit_vae(agent, make_batch(t=8), cfg, 40, "reward_loss")
     assert last < 0.5 * first
 
 
@@ -604,11 +519,11 @@ def test_agent_on_cuda() -> None:
     action, _, _ = agent.act(torch.randn(4, OBS, device="cuda"), feat,
                              torch.randn(4, INSTR, device="cuda"))
     assert action.device.type == "cuda"
-    loss, _ = agent.vae_loss(make_batch().to("cuda"), cfg.vae, True)
+    loss, _ = vae_loss(agent, make_batch().to("cuda"), cfg)
     loss.backward()
 
 
-# ---------------------------------------------------------------- task decoder (vae.task_loss_coef)
+# ---------------------------------------------------------------- task decoder (experimental)
 
 
 def _with_goals(batch: VAEBatch, seed: int = 7) -> VAEBatch:
@@ -621,30 +536,28 @@ def _with_goals(batch: VAEBatch, seed: int = 7) -> VAEBatch:
 def test_task_decoder_is_built_last_and_only_when_asked() -> None:
     """Off by default; on, it adds the decoder and its goal statistics and leaves every other
     weight as a seed gives it without the decoder."""
-    plain, decoded = make_agent(seed=4), make_agent(seed=4, task_loss_coef=1.0)
+    plain, decoded = make_agent(seed=4), make_agent(seed=4, task_decoder_coef=1.0)
     assert plain.task_decoder is None and decoded.task_decoder is not None
     sp, sd = plain.state_dict(), decoded.state_dict()
     extra = set(sd) - set(sp)
-    assert extra and all(k.startswith("task_decoder.") or k in ("goal_mean", "goal_std")
-                         for k in extra)
+    assert extra and all(k.startswith("task_decoder.") for k in extra)
+    assert {"task_decoder.goal_mean", "task_decoder.goal_std"} <= extra
     assert all(torch.equal(sp[k], sd[k]) for k in sp)
     assert {id(p) for p in decoded.task_decoder.parameters()} <= {id(p) for p in
                                                                    decoded.vae_parameters()}
-    with pytest.raises(ValueError, match="no task decoder"):
-        plain.set_goal_stats(torch.zeros(4, 3))
 
 
 def test_task_loss_matches_a_hand_computation() -> None:
     coef = 2.0
-    cfg = small_cfg("varibad", task_loss_coef=coef, elbo_timesteps=100)
+    cfg = small_cfg("varibad", task_decoder_coef=coef, elbo_timesteps=100)
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
     batch = _with_goals(make_batch(t=6))
-    agent.set_goal_stats(batch.task_goal)
+    agent.task_decoder.set_goal_stats(batch.task_goal)
     drawn = []
     sample = agent.encoder.sample
     agent.encoder.sample = lambda post: drawn.append(sample(post)) or drawn[-1]
-    loss, metrics = agent.vae_loss(batch, cfg.vae, False)
+    loss, metrics = vae_loss(agent, batch, cfg)
     (z,) = drawn                                                   # (M, B, L)
     with torch.no_grad():
         mean = batch.task_goal.mean(0)
@@ -661,14 +574,14 @@ def test_task_loss_matches_a_hand_computation() -> None:
 
 
 def test_task_decoder_needs_the_goals_and_learns_them() -> None:
-    cfg = small_cfg("varibad", task_loss_coef=1.0, elbo_timesteps=100)
+    cfg = small_cfg("varibad", task_decoder_coef=1.0, elbo_timesteps=100)
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
     with pytest.raises(ValueError, match="task_goal"):
-        agent.vae_loss(make_batch(t=6), cfg.vae, False)
+        vae_loss(agent, make_batch(t=6), cfg)
     batch = _with_goals(make_batch(t=6))
-    agent.set_goal_stats(batch.task_goal)
-    first, last = fit_vae(agent, batch, cfg.vae, 150, "task_loss")
+    agent.task_decoder.set_goal_stats(batch.task_goal)
+    first, last = fit_vae(agent, batch, cfg, 150, "task_loss")
     # The four episodes differ, so the encoder can tell their goals apart.
     assert last < 0.5 * first
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import time
@@ -14,6 +13,7 @@ from metaworld.policies import SawyerReachV3Policy
 from metaworld.types import Task
 
 from cfohlr.config import EnvConfig
+from cfohlr.rollout import ScriptedPolicy, run_meta_episodes
 from cfohlr.tasks import (
     MetaEpisodeStats,
     Sampler,
@@ -21,7 +21,6 @@ from cfohlr.tasks import (
     StepResult,
     TaskSpec,
     load_benchmark_by_name,
-    run_meta_episode,
 )
 
 
@@ -43,8 +42,7 @@ def _actions(n: int, steps: int, seed: int = 0) -> np.ndarray:
 def _trajectory(sampler: Sampler, tasks, actions: np.ndarray) -> list[StepResult]:
     sampler.set_tasks(tasks)
     first = sampler.reset()
-    out = [StepResult(first, first, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
-                      np.zeros(0), -1)]
+    out = [StepResult(first, first, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), -1)]
     for a in actions:
         out.append(sampler.step(a))
     return out
@@ -53,7 +51,7 @@ def _trajectory(sampler: Sampler, tasks, actions: np.ndarray) -> list[StepResult
 def _assert_same(a: list[StepResult], b: list[StepResult]) -> None:
     assert len(a) == len(b)
     for x, y in zip(a, b):
-        for name in ("obs", "next_obs", "reward", "success", "target_distance", "rollout_done",
+        for name in ("obs", "next_obs", "reward", "success", "rollout_done",
                      "meta_done"):
             np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
         assert x.rollout_index == y.rollout_index
@@ -102,25 +100,13 @@ def test_goal_hidden_by_default_and_observable_on_request(reach):
     np.testing.assert_array_equal(h[:, :-3], o[:, :-3])
 
 
-def test_target_distance_is_the_gripper_to_goal_distance_on_reach(reach):
-    with Sampler(4, 0, 5, 1, seed=0) as s:
-        s.set_tasks(reach)
-        s.reset()
-        for a in _actions(4, 5):
-            res = s.step(a)
-            want = [np.linalg.norm(env.tcp_center - env._target_pos) for env in s._block.active]
-            np.testing.assert_allclose(res.target_distance, want, rtol=1e-5)
-            assert res.target_distance.dtype == np.float32 and np.all(res.target_distance > 0)
-
-
 def test_expert_reach_succeeds_in_both_rollouts(reach):
     expert = SawyerReachV3Policy()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the expert warns that its gains exceed [-1, 1]
         with Sampler(4, 2, horizon=150, n_roll=2, goal_observable=True) as s:
-            stats = run_meta_episode(s, reach, lambda obs: np.stack([expert.get_action(o)
-                                                                     for o in obs]))
-    assert stats.done and stats.steps == 300
+            stats = run_meta_episodes(ScriptedPolicy(expert.get_action), reach, s)
+    assert stats.env_steps == 4 * 300
     np.testing.assert_array_equal(stats.success, np.ones((4, 2)))
     assert stats.returns.shape == (4, 2) and np.all(stats.returns > 0)
     np.testing.assert_allclose(stats.returns[:, 0], stats.returns[:, 1])  # same start, same policy
@@ -129,7 +115,8 @@ def test_expert_reach_succeeds_in_both_rollouts(reach):
 def test_random_policy_fails_reach(reach):
     rng = np.random.default_rng(0)
     with Sampler(4, 0, horizon=20, n_roll=2) as s:
-        stats = run_meta_episode(s, reach, lambda obs: rng.uniform(-1, 1, (len(obs), 4)))
+        stats = run_meta_episodes(ScriptedPolicy(lambda obs: rng.uniform(-1, 1, (len(obs), 4)),
+                                                 batched=True), reach, s)
     assert stats.success.shape == (4, 2) and stats.success.max() == 0
 
 
@@ -139,7 +126,7 @@ def test_meta_episode_stats_per_rollout():
 
     def res(k, reward, success, done=False):
         return StepResult(np.zeros((2, 39)), np.zeros((2, 39)), np.asarray(reward, np.float32),
-                          np.asarray(success, np.float32), np.zeros(2, np.float32), z,
+                          np.asarray(success, np.float32), z,
                           np.full(2, done), k)
 
     stats.add(res(0, [1.0, 2.0], [0, 1]))
@@ -152,27 +139,6 @@ def test_meta_episode_stats_per_rollout():
     np.testing.assert_array_equal(stats.max_success, [1, 1])
     with pytest.raises(RuntimeError):
         stats.add(res(1, [0, 0], [0, 0]))
-
-
-def test_hide_objects_zeroes_only_the_object_columns(mix):
-    """Same actions with and without hide_objects: the object slots (current and previous frame)
-    are zero in every observation, and hand, gripper, reward and success are unchanged."""
-    from cfohlr.tasks.sampler import OBJECT_COLUMNS
-
-    acts = _actions(len(mix), 12)
-    with Sampler(4, 0, 5, 3, seed=1) as s:
-        shown = _trajectory(s, mix, acts)
-    with Sampler(4, 2, 5, 3, seed=1, hide_objects=True) as s:
-        hidden = _trajectory(s, mix, acts)
-    keep = np.setdiff1d(np.arange(Sampler.obs_dim), OBJECT_COLUMNS)
-    assert len(OBJECT_COLUMNS) == 28 and {0, 1, 2, 3, 18, 19, 20, 21}.issubset(keep)
-    assert np.abs(shown[0].obs[:, OBJECT_COLUMNS]).sum() > 0  # the objects are there to hide
-    for a, b in zip(shown, hidden):
-        for name in ("obs", "next_obs"):
-            np.testing.assert_array_equal(getattr(b, name)[:, OBJECT_COLUMNS], 0.0)
-            np.testing.assert_array_equal(getattr(a, name)[:, keep], getattr(b, name)[:, keep])
-        np.testing.assert_array_equal(a.reward, b.reward)
-        np.testing.assert_array_equal(a.success, b.success)
 
 
 def test_same_trajectory_for_same_actions_in_every_layout(mix):
@@ -304,9 +270,6 @@ def test_from_config():
     with Sampler.from_config(cfg, seed=0) as s:
         assert (s.n_envs, s.n_workers, s.horizon, s.n_roll) == (3, 0, 40, 2)
         assert s.meta_episode_len == 80
-        assert not s.hide_objects
         assert not s.goal_observable
-    with Sampler.from_config(dataclasses.replace(cfg, hide_objects=True), seed=0) as s:
-        assert s.hide_objects
-    with Sampler.from_config(dataclasses.replace(cfg, goal_observable=True), seed=0) as s:
+    with Sampler.from_config(cfg, seed=0, goal_observable=True) as s:
         assert s.goal_observable

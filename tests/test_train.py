@@ -114,18 +114,21 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
 
 
 def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):
-    """train.freeze_encoder_at: after it, encoder, decoders and their input statistics keep
-    their values while the policy still changes; the VAE losses are still logged (measured on a
-    batch, no step). On --resume the schedule may be set, like every train.* field."""
+    """experimental.encoder_freeze: after it, encoder and decoders keep their values while the
+    policy still changes; the VAE losses are still logged (measured on a batch, no step). On
+    --resume the schedule may be set, like every train.* field."""
     import torch
 
+    from cfohlr.experimental import encoder_freeze
+
     base = preset("smoke")
-    cfg = dataclasses.replace(base, vae=dataclasses.replace(base.vae, norm_obs=True),
-                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    cfg = dataclasses.replace(base, train=TrainConfig(total_env_steps=base.steps_per_iter))
     Trainer(cfg, tmp_path / "run", quiet=True).run()
     before = ckpt_io.load(tmp_path / "run")
-    resumed = dataclasses.replace(cfg, train=TrainConfig(total_env_steps=3 * base.steps_per_iter,
-                                                         freeze_encoder_at=base.steps_per_iter))
+    resumed = dataclasses.replace(
+        cfg, train=TrainConfig(total_env_steps=3 * base.steps_per_iter),
+        experimental=dataclasses.replace(
+            cfg.experimental, encoder_freeze=encoder_freeze.Settings(base.steps_per_iter)))
     Trainer(resumed, tmp_path / "run", resume=True, quiet=True).run()
     after = ckpt_io.load(tmp_path / "run")
     assert after.meta["env_steps"] == 3 * base.steps_per_iter
@@ -135,123 +138,11 @@ def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):
     assert vae_names
     for name in vae_names:
         assert torch.equal(sa[name], sb[name]), name
-    assert torch.equal(before.agent.vae_obs_rms.mean, after.agent.vae_obs_rms.mean)
     policy_names = {n for n, p in before.agent.named_parameters()
                     if any(p is q for q in before.agent.policy_parameters())}
     assert any(not torch.equal(sa[n], sb[n]) for n in policy_names)
     progress = rows(tmp_path / "run" / "progress.csv")
     assert len(progress) == 3 and all(float(r["vae/total"]) > 0 for r in progress)
-
-
-def test_action_std_ceiling_falls_log_linearly_and_the_rollouts_use_it(tmp_path):
-    """train.anneal_action_std_from: from that env step the log std is clipped, before each
-    iteration's rollouts, to a ceiling going linearly from model.init_log_std to
-    log(train.final_action_std) at total_env_steps; before it (and without the option) no clip."""
-    import math
-
-    import torch
-
-    base = preset("smoke")
-    spi, total = base.steps_per_iter, 3 * base.steps_per_iter
-    cfg = dataclasses.replace(base, train=TrainConfig(total_env_steps=total, anneal_action_std_from=spi,
-                                                      final_action_std=0.2))
-    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
-    seen: list[torch.Tensor] = []
-    collect = trainer.collect
-
-    def spy(tasks):
-        seen.append(trainer.agent.log_std.detach().clone())
-        return collect(tasks)
-
-    trainer.collect = spy
-    trainer.run()
-    lo = math.log(0.2)
-    expected = [None, 0.0, 0.5 * lo]  # iterations starting at 0, spi, 2 spi
-    assert len(seen) == 3
-    for log_std, ceiling in zip(seen, expected, strict=True):
-        if ceiling is None:
-            assert torch.allclose(log_std, torch.zeros_like(log_std))  # init, unclipped
-        else:
-            assert float(log_std.max()) <= ceiling + 1e-6
-    assert float(seen[2].max()) == pytest.approx(0.5 * lo, abs=1e-6)  # the learned std was above it
-    trainer.state.env_steps = total
-    assert trainer.action_log_std_ceiling() == pytest.approx(lo)
-    free = Trainer(dataclasses.replace(cfg, train=TrainConfig(total_env_steps=total)), tmp_path / "free",
-                   quiet=True)
-    free.state.env_steps = 2 * spi
-    assert free.action_log_std_ceiling() is None
-    with pytest.raises(SystemExit, match="final-action-std must be > 0"):
-        Trainer(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, final_action_std=0.0)),
-                tmp_path / "bad", quiet=True)
-
-
-def _run_one_iteration_spying_policy_rewards(tmp_path, monkeypatch, edit_storage=None, **ppo):
-    """One smoke iteration with the given ppo fields (reward normalisation off); returns the
-    trainer, the iteration's storage (after edit_storage) and the rewards GAE was given."""
-    import torch
-
-    import cfohlr.train as train_mod
-
-    base = preset("smoke")
-    cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, norm_reward=False, **ppo),
-                              train=TrainConfig(total_env_steps=base.steps_per_iter))
-    trainer = Trainer(cfg, tmp_path / "run", quiet=True)
-    collect, gae = trainer.collect, train_mod.compute_gae
-    seen: dict[str, torch.Tensor] = {}
-
-    def spy_collect(tasks):
-        storage, instr = collect(tasks)
-        if edit_storage is not None:
-            edit_storage(storage)
-        seen["storage"] = storage
-        return storage, instr
-
-    def spy_gae(rewards, *args):
-        seen["rewards"] = rewards
-        return gae(rewards, *args)
-
-    trainer.collect = spy_collect
-    monkeypatch.setattr(train_mod, "compute_gae", spy_gae)
-    trainer.run()
-    return trainer, seen["storage"], seen["rewards"]
-
-
-def _assert_vae_kept_raw_rewards(trainer, storage) -> None:
-    import torch
-
-    stored = trainer.vae_buffer.state_tensors()["rewards"]  # (B, T, 1): this iteration's episodes
-    assert torch.equal(stored.squeeze(-1).T, storage.rewards)
-
-
-def test_success_bonus_is_added_to_the_policy_reward_only(tmp_path, monkeypatch):
-    """ppo.success_bonus: GAE sees reward + bonus x success; the VAE buffer keeps the raw reward."""
-    import torch
-
-    def half_succeed(storage):  # the smoke task rarely succeeds: make half the steps count
-        storage.successes = (torch.rand(storage.successes.shape,
-                                        generator=torch.Generator().manual_seed(0)) < 0.5).float()
-
-    trainer, st, rewards = _run_one_iteration_spying_policy_rewards(
-        tmp_path, monkeypatch, half_succeed, success_bonus=5.0)
-    assert st.successes.sum() > 0
-    assert torch.allclose(rewards, st.rewards + 5.0 * st.successes)
-    _assert_vae_kept_raw_rewards(trainer, st)
-
-
-def test_target_distance_penalty_is_taken_from_the_policy_reward_only(tmp_path, monkeypatch):
-    """ppo.target_distance_coef: GAE sees reward - coef x info["obj_to_target"]; the VAE buffer
-    keeps the raw reward; an env without that info is refused by name."""
-    import torch
-
-    trainer, st, rewards = _run_one_iteration_spying_policy_rewards(
-        tmp_path, monkeypatch, target_distance_coef=2.0)
-    assert torch.all(st.target_distances > 0) and torch.all(st.target_distances < 1.5)  # metres
-    assert torch.allclose(rewards, st.rewards - 2.0 * st.target_distances)
-    _assert_vae_kept_raw_rewards(trainer, st)
-
-    st.target_distances[3, 0] = float("nan")
-    with pytest.raises(ValueError, match="obj_to_target"):
-        Trainer._target_distances(st)
 
 
 def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
@@ -274,24 +165,27 @@ def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
 
 
 def test_task_decoder_trains_on_the_hidden_goals_and_round_trips(tmp_path):
-    """vae.task_loss_coef: the trainer standardises by the train goals, hands each meta-episode's
-    goal to the VAE buffer, logs the task loss and the decoded-goal error in metres, and the
-    checkpoint keeps the goal statistics; --resume goes on from them."""
+    """experimental.task_decoder: the trainer standardises by the train goals, hands each
+    meta-episode's goal to the VAE buffer, logs the task loss and the decoded-goal error in
+    metres, and the checkpoint keeps the goal statistics; --resume goes on from them."""
     import torch
 
+    from cfohlr.experimental import task_decoder
     from cfohlr.tasks.goals import task_goals
 
     base = preset("smoke")
-    cfg = dataclasses.replace(base, vae=dataclasses.replace(base.vae, task_loss_coef=1.0),
-                              train=TrainConfig(total_env_steps=base.steps_per_iter))
+    cfg = dataclasses.replace(base, train=TrainConfig(total_env_steps=base.steps_per_iter),
+                              experimental=dataclasses.replace(
+                                  base.experimental, task_decoder=task_decoder.Settings(1.0)))
     trainer = Trainer(cfg, tmp_path / "run", quiet=True)
     goals = torch.from_numpy(task_goals(trainer.benchmark.train_tasks))
     trainer.run()
     ep = trainer.vae_buffer.episodes[0]
     assert any(torch.equal(ep["task_goal"], g) for g in goals)
     ck = ckpt_io.load(tmp_path / "run")
-    torch.testing.assert_close(ck.agent.goal_mean, goals.mean(0))
-    torch.testing.assert_close(ck.agent.goal_std, goals.std(0, correction=0).clamp_min(0.01))
+    torch.testing.assert_close(ck.agent.task_decoder.goal_mean, goals.mean(0))
+    torch.testing.assert_close(ck.agent.task_decoder.goal_std,
+                               goals.std(0, correction=0).clamp_min(0.01))
     longer = dataclasses.replace(cfg, train=TrainConfig(total_env_steps=2 * base.steps_per_iter))
     Trainer(longer, tmp_path / "run", resume=True, quiet=True).run()
     progress = rows(tmp_path / "run" / "progress.csv")

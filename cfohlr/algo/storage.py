@@ -9,7 +9,8 @@ import torch
 
 @dataclass
 class MetaEpisodeStorage:
-    """Preallocated (T, B, ...) tensors of one iteration, filled step by step by the trainer.
+    """Preallocated (T, B, ...) tensors of one iteration, filled step by step by the trainer's
+    on_step hook of the acting loop (cfohlr.rollout.run_batch).
 
     `policy_obs` is the normalised observation the policy acted on; `prev_obs`/`next_obs` are the
     raw observations the task encoder and decoders see. `feats` are the detached latent features
@@ -25,7 +26,6 @@ class MetaEpisodeStorage:
     values: torch.Tensor  # (T, B)
     rewards: torch.Tensor  # (T, B) raw env rewards
     successes: torch.Tensor  # (T, B)
-    target_distances: torch.Tensor  # (T, B) metres, info["obj_to_target"] (NaN if absent)
     rollout_done: torch.Tensor  # (T, B)
     feats: torch.Tensor  # (T, B, F)
     step: int = 0
@@ -36,7 +36,7 @@ class MetaEpisodeStorage:
         return cls(
             policy_obs=z(T, B, obs_dim), prev_obs=z(T, B, obs_dim), next_obs=z(T, B, obs_dim),
             actions=z(T, B, act_dim), env_actions=z(T, B, act_dim), logps=z(T, B), values=z(T, B),
-            rewards=z(T, B), successes=z(T, B), target_distances=z(T, B), rollout_done=z(T, B), feats=z(T, B, feat_dim),
+            rewards=z(T, B), successes=z(T, B), rollout_done=z(T, B), feats=z(T, B, feat_dim),
         )
 
     def insert(self, **tensors: torch.Tensor) -> None:

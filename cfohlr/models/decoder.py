@@ -1,6 +1,5 @@
 """Generative side of the task VAE: the mixture prior p(z | y) and the transition decoders
-p(r_{t+1} | s_t, a_t, z) (or p(r_{t+1} | s_{t+1}, z), model.reward_decoder_input),
-p(s_{t+1} | s_t, a_t, z), plus the closed-form KL terms of the ELBO.
+p(r_{t+1} | s_t, a_t, z), p(s_{t+1} | s_t, a_t, z), plus the closed-form KL terms of the ELBO.
 
 Shapes: L = latent_dim, K = n_components (K_y), leading dims `...` are free (e.g. (M, B) for M
 sampled latent time steps of B meta-episodes).
@@ -108,29 +107,25 @@ class TransitionDecoder(nn.Module):
         if not hidden:
             raise ValueError("decoder_hidden must have at least one layer")
         self.state_embed = nn.Linear(obs_dim, state_embed_dim)
-        # act_dim 0: a decoder of the state alone (VariBAD's reward decoder p(r | s_{t+1}, z)).
-        self.action_embed = nn.Linear(act_dim, action_embed_dim) if act_dim > 0 else None
-        in_dim = latent_dim + state_embed_dim + (action_embed_dim if act_dim > 0 else 0)
+        self.action_embed = nn.Linear(act_dim, action_embed_dim)
+        in_dim = latent_dim + state_embed_dim + action_embed_dim
         # One Linear over the concatenation [z, e_s, e_a], applied as two matmuls.
         self.first = nn.Linear(in_dim, hidden[0])
         self.latent_dim = latent_dim
         self.rest = MLP(hidden[0], hidden[1:], out_dim, activation="relu")
 
-    def _transition_part(self, obs: Tensor, action: Tensor | None) -> Tensor:
-        e = torch.relu(self.state_embed(obs))
-        if self.action_embed is not None:
-            e = torch.cat([e, torch.relu(self.action_embed(action))], -1)
+    def _transition_part(self, obs: Tensor, action: Tensor) -> Tensor:
+        e = torch.cat([torch.relu(self.state_embed(obs)), torch.relu(self.action_embed(action))], -1)
         return F.linear(e, self.first.weight[:, self.latent_dim:], self.first.bias)
 
     def _latent_part(self, z: Tensor) -> Tensor:
         return F.linear(z, self.first.weight[:, : self.latent_dim])
 
-    def forward(self, z: Tensor, obs: Tensor, action: Tensor | None) -> Tensor:
-        """z (..., L), obs (..., obs_dim) raw state, action (..., act_dim) or None for a
-        state-only decoder -> prediction (..., out)."""
+    def forward(self, z: Tensor, obs: Tensor, action: Tensor) -> Tensor:
+        """z (..., L), obs (..., obs_dim) raw state, action (..., act_dim) -> prediction (..., out)."""
         return self.rest(torch.relu(self._latent_part(z) + self._transition_part(obs, action)))
 
-    def decode_pairs(self, z: Tensor, obs: Tensor, action: Tensor | None, idx: Tensor) -> Tensor:
+    def decode_pairs(self, z: Tensor, obs: Tensor, action: Tensor, idx: Tensor) -> Tensor:
         """Decode transitions idx[m] of every meta-episode from latent z[m].
 
         z (M, B, L), obs (T, B, obs_dim), action (T, B, act_dim), idx (M, D) long in [0, T)

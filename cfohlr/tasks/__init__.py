@@ -12,7 +12,7 @@ from cfohlr.tasks.benchmarks import (
     load_benchmark_by_name,
 )
 from cfohlr.tasks.instructions import ALL_CLASSES, load_instructions
-from cfohlr.tasks.meta_episode import MetaEpisodeStats, run_meta_episode
+from cfohlr.tasks.meta_episode import MetaEpisodeStats
 from cfohlr.tasks.sampler import ACT_DIM, OBS_DIM, Sampler, SamplerError, StepResult
 
 __all__ = [
@@ -30,5 +30,4 @@ __all__ = [
     "load_benchmark",
     "load_benchmark_by_name",
     "load_instructions",
-    "run_meta_episode",
 ]

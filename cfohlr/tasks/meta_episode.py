@@ -1,20 +1,17 @@
 """A meta-episode: n_roll rollouts of H steps on one task (the encoder's memory spans them all).
 
-MetaEpisodeStats turns the sampler's StepResults into per-rollout returns and success; the
-agent-driven acting loop (cfohlr.rollout) feeds it, and run_meta_episode drives it with a scripted
-policy (tests, baselines).
+MetaEpisodeStats turns the sampler's StepResults into per-rollout returns and success; the one
+acting loop (cfohlr.rollout) feeds it, for agents and scripted policies alike.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:
-    from cfohlr.tasks.benchmarks import TaskSpec
-    from cfohlr.tasks.sampler import Sampler, StepResult
+    from cfohlr.tasks.sampler import StepResult
 
 
 class MetaEpisodeStats:
@@ -52,24 +49,3 @@ class MetaEpisodeStats:
     def max_success(self) -> np.ndarray:
         """(B,) float32: success in any rollout (the paper's "maximum success")."""
         return self.success.max(axis=1)
-
-
-def run_meta_episode(
-    sampler: Sampler,
-    tasks: Sequence[TaskSpec],
-    policy_fn: Callable[[np.ndarray], np.ndarray],
-) -> MetaEpisodeStats:
-    """One meta-episode of a memoryless scripted policy on tasks (len B).
-
-    policy_fn maps obs (B, obs_dim) float32 to actions (B, act_dim); actions are clipped to
-    [-1, 1]. Returns the per-rollout returns and success.
-    """
-    sampler.set_tasks(tasks)
-    obs = sampler.reset()
-    stats = MetaEpisodeStats(sampler.n_envs, sampler.n_roll)
-    while not stats.done:
-        actions = np.clip(np.asarray(policy_fn(obs), dtype=np.float32), -1.0, 1.0)
-        result = sampler.step(actions)
-        stats.add(result)
-        obs = result.obs
-    return stats

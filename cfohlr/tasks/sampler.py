@@ -41,9 +41,6 @@ OBS_DIM = 39
 """Meta-World v3 observation width (hand, gripper, objects, the previous frame, goal)."""
 ACT_DIM = 4
 """Meta-World v3 action width (xyz displacement, gripper effort), each in [-1, 1]."""
-OBJECT_COLUMNS = np.r_[4:18, 22:36]
-"""Columns of the objects (two objects x position + quaternion) in the current and previous
-frame of a Meta-World v3 observation: what Sampler(hide_objects=True) zeroes."""
 MAX_PATH_LENGTH = 500
 """Meta-World envs refuse to step past 500 steps without a reset, so H <= 500."""
 
@@ -69,10 +66,6 @@ class StepResult:
     """(B,) float32: reward of this step."""
     success: np.ndarray
     """(B,) float32: info["success"] of this step (1.0 or 0.0)."""
-    target_distance: np.ndarray
-    """(B,) float32, metres: info["obj_to_target"] of this step, Meta-World's distance of what the
-    task moves (the gripper for reach, the object otherwise) to the goal; NaN where an env does
-    not report it. Only `ppo.target_distance_coef` reads it (training-only shaping)."""
     rollout_done: np.ndarray
     """(B,) bool: this step ended a rollout (every H steps, the meta-episode's last step too)."""
     meta_done: np.ndarray
@@ -154,16 +147,13 @@ class _EnvBlock:
             obs[i] = env.reset()[0]
 
     def step(self, actions: np.ndarray, obs: np.ndarray, next_obs: np.ndarray,
-             reward: np.ndarray, success: np.ndarray, distance: np.ndarray,
-             reset_after: bool) -> None:
-        """actions (n, act_dim) in; next_obs, reward, success, distance out; obs out if
-        reset_after."""
+             reward: np.ndarray, success: np.ndarray, reset_after: bool) -> None:
+        """actions (n, act_dim) in; next_obs, reward, success out; obs out if reset_after."""
         for i, env in enumerate(self.active):
             o, r, _terminated, _truncated, info = env.step(actions[i])
             next_obs[i] = o
             reward[i] = r
             success[i] = float(info["success"])
-            distance[i] = float(info.get("obj_to_target", np.nan))
             if reset_after:
                 obs[i] = env.reset()[0]
 
@@ -178,8 +168,7 @@ class _EnvBlock:
 # --------------------------------------------------------------------------------------------
 # Worker processes
 
-_WIDTHS = {"actions": ACT_DIM, "obs": OBS_DIM, "next_obs": OBS_DIM, "reward": 1, "success": 1,
-           "distance": 1}
+_WIDTHS = {"actions": ACT_DIM, "obs": OBS_DIM, "next_obs": OBS_DIM, "reward": 1, "success": 1}
 
 
 class _Buffers:
@@ -195,7 +184,6 @@ class _Buffers:
         self.next_obs = view("next_obs")
         self.reward = view("reward")
         self.success = view("success")
-        self.distance = view("distance")
 
 
 def _limit_threads() -> None:
@@ -241,7 +229,7 @@ def _worker_main(conn, parent_end, raw: dict, n_envs: int, lo: int, hi: int, see
             try:
                 if cmd == _CMD_STEP or cmd == _CMD_STEP_RESET:
                     block.step(buf.actions[sl], buf.obs[sl], buf.next_obs[sl], buf.reward[sl],
-                               buf.success[sl], buf.distance[sl], cmd == _CMD_STEP_RESET)
+                               buf.success[sl], cmd == _CMD_STEP_RESET)
                 elif cmd == _CMD_RESET:
                     block.reset(buf.obs[sl])
                 elif cmd == _CMD_TASKS:
@@ -279,7 +267,6 @@ class Sampler:
     n_workers=0 steps all envs in this process; otherwise n_workers processes (at most n_envs)
     each step a contiguous block of envs. goal_observable=True puts the goal into the obs (for
     tests with Meta-World's scripted experts); the default is the benchmarks' goal-hidden envs.
-    hide_objects=True zeroes OBJECT_COLUMNS of every observation returned (EnvConfig.hide_objects).
     step() = step_async() + step_wait(); between the two the caller may compute (e.g. actions of
     another sampler's envs: double buffering). Use as a context manager or call close().
     """
@@ -296,7 +283,6 @@ class Sampler:
         seed: int = 0,
         *,
         goal_observable: bool = False,
-        hide_objects: bool = False,
         start_method: str = "forkserver",
     ) -> None:
         if n_envs < 1:
@@ -314,7 +300,6 @@ class Sampler:
         self.n_roll = n_roll
         self.seed = seed
         self.goal_observable = goal_observable
-        self.hide_objects = hide_objects
         self._t: int | None = None  # steps taken in this meta-episode; None: not reset yet
         self._pending: int | None = None  # rollout index of a step started by step_async
         self._tasks: tuple[TaskSpec, ...] | None = None
@@ -331,14 +316,11 @@ class Sampler:
             self._start_workers(start_method)
 
     @classmethod
-    def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool | None = None
-                    ) -> Sampler:
-        """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll,
-        hide_objects, goal_observable unless given)."""
-        if goal_observable is None:
-            goal_observable = env.goal_observable
+    def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool = False) -> Sampler:
+        """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll);
+        goal_observable: the experimental oracle (cfohlr.experimental.oracle)."""
         return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
-                   goal_observable=goal_observable, hide_objects=env.hide_objects)
+                   goal_observable=goal_observable)
 
     def _start_workers(self, start_method: str) -> None:
         import multiprocessing as mp
@@ -424,7 +406,7 @@ class Sampler:
                 self._send(w, _CMD_RESET)
             self._collect(_STEP_TIMEOUT_S)
         self._t = 0
-        return self._observed(self._buf.obs.copy())
+        return self._buf.obs.copy()
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env once with actions (B, act_dim) in [-1, 1] (clipped again here)."""
@@ -451,7 +433,7 @@ class Sampler:
         np.clip(actions, -1.0, 1.0, out=buf.actions)
         if self._block is not None:
             self._block.step(buf.actions, buf.obs, buf.next_obs, buf.reward, buf.success,
-                             buf.distance, reset_after)
+                             reset_after)
         else:
             cmd = _CMD_STEP_RESET if reset_after else _CMD_STEP
             for w in range(self.n_workers):
@@ -470,22 +452,16 @@ class Sampler:
         rollout_end = self._t % self.horizon == 0
         meta_end = self._t == self.meta_episode_len
         buf = self._buf
-        next_obs = self._observed(buf.next_obs.copy())
+        next_obs = buf.next_obs.copy()
         return StepResult(
-            obs=self._observed(buf.obs.copy()) if rollout_end and not meta_end else next_obs.copy(),
+            obs=buf.obs.copy() if rollout_end and not meta_end else next_obs.copy(),
             next_obs=next_obs,
             reward=buf.reward.copy(),
             success=buf.success.copy(),
-            target_distance=buf.distance.copy(),
             rollout_done=np.full(self.n_envs, rollout_end),
             meta_done=np.full(self.n_envs, meta_end),
             rollout_index=rollout_index,
         )
-
-    def _observed(self, obs: np.ndarray) -> np.ndarray:
-        if self.hide_objects:
-            obs[:, OBJECT_COLUMNS] = 0.0
-        return obs
 
     def close(self) -> None:
         """Stop the workers and free the envs (idempotent)."""
