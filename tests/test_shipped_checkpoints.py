@@ -25,15 +25,26 @@ NONE_SHIPPED = (f"no checkpoints shipped yet in {SHIPPED} "
                 f"(ship one with `cfohlr ship RUN --out {SHIPPED}/NAME`)")
 
 
+EXPERIMENTS = "experiments"
+"""checkpoints/experiments/: checkpoints of research levers (cfohlr/experimental/)."""
+
+
 def shipped_folders() -> list[Path]:
-    """The shipped checkpoint folders: the non-hidden subfolders of checkpoints/."""
+    """The shipped checkpoint folders: the non-hidden subfolders of checkpoints/ and of
+    checkpoints/experiments/."""
     if not SHIPPED.is_dir():
         return []
-    return sorted(p for p in SHIPPED.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def children(folder: Path) -> list[Path]:
+        return [p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")]
+
+    main = [p for p in children(SHIPPED) if p.name != EXPERIMENTS]
+    extra = children(SHIPPED / EXPERIMENTS) if (SHIPPED / EXPERIMENTS).is_dir() else []
+    return sorted(main) + sorted(extra)
 
 
 FOLDERS = shipped_folders()
-PARAMS = ([pytest.param(p, id=p.name) for p in FOLDERS]
+PARAMS = ([pytest.param(p, id=str(p.relative_to(SHIPPED))) for p in FOLDERS]
           or [pytest.param(None, id="none", marks=pytest.mark.skip(reason=NONE_SHIPPED))])
 
 
