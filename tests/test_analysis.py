@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.analysis import figures, gates, latents, replay
+from cfohlr.analysis import export, figures, gates, latents, replay
+from cfohlr.analysis.progress import read_progress
 from cfohlr.config import preset
 from cfohlr.evaluate import aggregate, evaluate_checkpoint
 from cfohlr.models.factory import build_modules
@@ -274,7 +275,7 @@ def all_figures(plain_ckpt, gated_ckpt, encoder, recording, tmp_path_factory):
     report = evaluate_checkpoint(plain_ckpt, goals=2, horizon=3, progress=False, write=False)
     ls = latents.collect_latents(plain_ckpt, split="train", goals=3, horizon=5)
     return {
-        "curves": figures.learning_curves_figure(progress, smooth=2),
+        "curves": figures.learning_curves_figure({"run": read_progress(progress)}, smooth=2),
         "eval": figures.eval_figure(report),
         "eval_summary": figures.eval_figure(aggregate([report, report])),
         "holistic": figures.latent_holistic_figure(ls, "pca", stride=2),
@@ -303,14 +304,14 @@ def test_figure_inputs_are_checked(plain_ckpt):
     with pytest.raises(ValueError, match="no train split"):
         figures.eval_figure(report, "train")
     with pytest.raises(FileNotFoundError):
-        figures.read_progress(plain_ckpt / "nope.csv")
+        read_progress(plain_ckpt / "nope.csv")
 
 
-@pytest.mark.skipif(figures.find_browser() is None,
+@pytest.mark.skipif(export.find_browser() is None,
                     reason="no Chromium for kaleido (install chromium or set BROWSER_PATH)")
 def test_export_writes_non_empty_png_svg_pdf(all_figures, tmp_path):
     figs = {k: all_figures[k] for k in ("curves", "gates")}
-    result = figures.export_figures(figs, tmp_path)
+    result = export.export_figures(figs, tmp_path)
     assert result.reason is None, result.reason
     for name in figs:
         for fmt, magic in (("png", b"\x89PNG"), ("svg", b"<svg"), ("pdf", b"%PDF")):
@@ -319,8 +320,8 @@ def test_export_writes_non_empty_png_svg_pdf(all_figures, tmp_path):
 
 
 def test_export_without_a_browser_writes_html_and_says_why(all_figures, tmp_path, monkeypatch):
-    monkeypatch.setattr(figures, "find_browser", lambda: None)
-    result = figures.export_figures({"curves": all_figures["curves"]}, tmp_path)
+    monkeypatch.setattr(export, "find_browser", lambda: None)
+    result = export.export_figures({"curves": all_figures["curves"]}, tmp_path)
     assert result.written == [] and "no Chromium" in result.reason
     html = (tmp_path / "curves.html").read_text()
     assert "plotly" in html.lower() and len(html) > 100_000  # plotly.js inlined
@@ -359,8 +360,8 @@ def test_rendering_gives_frames_or_says_how_to_enable_it(reach):
 
 def test_core_modules_do_not_import_streamlit_or_viser():
     code = ("import sys\n"
-            "import cfohlr.evaluate, cfohlr.rollout, cfohlr.cli\n"
-            "from cfohlr.analysis import figures, gates, latents, replay, stats\n"
+            "import cfohlr.evaluate, cfohlr.rollout, cfohlr.cli, cfohlr.report, cfohlr.stats\n"
+            "from cfohlr.analysis import export, figure_set, figures, gates, latents, replay\n"
             "bad = [m for m in ('streamlit', 'viser') if m in sys.modules]\n"
             "assert not bad, bad\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -369,7 +370,7 @@ def test_core_modules_do_not_import_streamlit_or_viser():
 
 
 def test_export_of_html_only(all_figures, tmp_path):
-    result = figures.export_figures({"curves": all_figures["curves"]}, tmp_path, formats=(),
-                                    html=True)
+    result = export.export_figures({"curves": all_figures["curves"]}, tmp_path, formats=(),
+                                   html=True)
     assert result.written == [] and result.reason is None
     assert (tmp_path / "curves.html").stat().st_size > 100_000

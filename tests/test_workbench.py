@@ -374,12 +374,12 @@ def test_counting_agent_reports_progress_and_forwards() -> None:
 def test_html_export_always_works_and_static_ones_need_chromium() -> None:
     import plotly.graph_objects as go
 
-    from cfohlr.analysis import figures
+    from cfohlr.analysis import export
 
     fig = go.Figure(go.Bar(x=[1, 2], y=[3, 4]))
     html = exports.figure_bytes(fig, "html")
     assert b"<html" in html[:200] and b"plotly" in html
-    if figures.find_browser() is None:
+    if export.find_browser() is None:
         pytest.skip("no Chromium for kaleido")
     assert exports.figure_bytes(fig, "png")[:8] == b"\x89PNG\r\n\x1a\n"
 

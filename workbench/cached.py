@@ -19,6 +19,7 @@ import plotly.graph_objects as go
 import streamlit as st
 
 from cfohlr.analysis import figures, gates, latents
+from cfohlr.analysis.progress import read_progress
 from cfohlr.analysis.replay import Recording
 from workbench import checkpoints, evaluation, session
 from workbench.progress import Progress, counting
@@ -28,7 +29,7 @@ from workbench.progress import Progress, counting
 
 @st.cache_data(max_entries=32, show_spinner=False)
 def _curves(path: str, mtime: float, smooth: int, label: str) -> go.Figure:
-    return figures.learning_curves_figure({label: path}, smooth=smooth)
+    return figures.learning_curves_figure({label: read_progress(path)}, smooth=smooth)
 
 
 def learning_curves(folder: Path, smooth: int = 1) -> go.Figure | None:

@@ -1,7 +1,7 @@
 """Export buttons under every figure: PNG, SVG, PDF (kaleido + a local Chromium) and HTML.
 
 The files are made only when a button is clicked (st.download_button with a callable), so a
-page pays nothing for its buttons; cfohlr.analysis.figures.export_figures does the writing.
+page pays nothing for its buttons; cfohlr.analysis.export.export_figures does the writing.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import plotly.graph_objects as go
 import streamlit as st
 
-from cfohlr.analysis import figures
+from cfohlr.analysis import export
 
 MIME = {"png": "image/png", "svg": "image/svg+xml", "pdf": "application/pdf",
         "html": "text/html"}
@@ -24,9 +24,9 @@ def figure_bytes(fig: go.Figure, fmt: str) -> bytes:
     format without a usable Chromium raises RuntimeError saying why."""
     with tempfile.TemporaryDirectory(prefix="cfohlr-export-") as tmp:
         if fmt == "html":
-            figures.export_figures({"figure": fig}, tmp, formats=(), html=True)
+            export.export_figures({"figure": fig}, tmp, formats=(), html=True)
         else:
-            report = figures.export_figures({"figure": fig}, tmp, formats=(fmt,))
+            report = export.export_figures({"figure": fig}, tmp, formats=(fmt,))
             if report.reason is not None:
                 raise RuntimeError(f"no {fmt.upper()}: {report.reason}")
         return (Path(tmp) / f"figure.{fmt}").read_bytes()
@@ -41,7 +41,7 @@ def export_buttons(fig: go.Figure, name: str, key: str | None = None) -> None:
     always). The file is made from `fig` when clicked: do not change the figure afterwards."""
     base = _slug(name)
     key = key or base
-    formats = (["png", "svg", "pdf"] if figures.find_browser() else []) + ["html"]
+    formats = (["png", "svg", "pdf"] if export.find_browser() else []) + ["html"]
     cols = st.columns(len(formats) + 1, gap="small", width=90 * (len(formats) + 1))
     for col, fmt in zip(cols, formats):
         col.download_button(fmt.upper(), data=lambda fmt=fmt: figure_bytes(fig, fmt),

@@ -1,35 +1,28 @@
-"""Plotly figures of the analyses and their export (PNG, SVG, PDF through kaleido and a local
-Chromium; self-contained HTML where no browser exists).
+"""Plotly figures of the analyses: pure functions of data, each returning a
+plotly.graph_objects.Figure.
 
-Builders take the data objects of cfohlr.evaluate / cfohlr.analysis.* and return
-plotly.graph_objects.Figure; nothing here runs an agent except `export_paper_set`, which collects
-what the paper set needs through those modules.
+Builders take the data objects of cfohlr.evaluate (eval.json dicts, aggregate summaries),
+cfohlr.analysis.progress (progress.csv columns) and cfohlr.analysis.latents / gates / replay;
+they read no files, run no agent and write nothing. cfohlr.analysis.figure_set gathers the
+paper's figure set for a checkpoint; cfohlr.analysis.export writes figures to files.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import os
-import shutil
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import plotly.graph_objects as go
 
+from cfohlr.analysis.latents import LatentSet, embed_2d, latent_scores
+
 if TYPE_CHECKING:
     from cfohlr.analysis.gates import Counterfactual, GateDiff, GateTable
-    from cfohlr.analysis.latents import LatentSet
     from cfohlr.analysis.replay import Recording
 
-FORMATS = ("png", "svg", "pdf")
 _TEMPLATE = "plotly_white"
-_BROWSER_CANDIDATES = ("/usr/bin/chromium", "chromium", "chromium-browser", "google-chrome",
-                       "google-chrome-stable", "chrome")
 
 
 def palette(n: int) -> list[str]:
@@ -50,47 +43,20 @@ def _layout(fig: go.Figure, title: str, **kw: Any) -> go.Figure:
 # Learning curves
 
 
-def read_progress(path: str | Path) -> dict[str, np.ndarray]:
-    """progress.csv (a file, or a run / checkpoint folder holding one) -> {column: (rows,)}.
-    Non-numeric cells become NaN."""
-    path = Path(path)
-    if path.is_dir():
-        for cand in (path / "progress.csv", path / "checkpoint" / "progress.csv"):
-            if cand.exists():
-                path = cand
-                break
-    if not path.is_file():
-        raise FileNotFoundError(f"no progress.csv at {path}")
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        raise ValueError(f"{path} has no rows yet")
-
-    def num(v: str | None) -> float:
-        try:
-            return float(v) if v not in (None, "") else math.nan
-        except ValueError:
-            return math.nan
-
-    return {k: np.array([num(r.get(k)) for r in rows]) for k in rows[0]}
-
-
 DEFAULT_CURVES: tuple[tuple[str, ...], ...] = (("success_r1", "success_r2", "success_max"),
                                                ("return_r1", "return_r2"))
 
 
-def learning_curves_figure(runs: str | Path | Mapping[str, str | Path],
+def learning_curves_figure(runs: Mapping[str, Mapping[str, np.ndarray]],
                            panels: Sequence[Sequence[str]] = DEFAULT_CURVES,
                            x: str = "env_steps", smooth: int = 1) -> go.Figure:
     """Training curves against env steps: one panel per group of progress.csv columns (default:
-    success per rollout, returns per rollout), one line per run and column. runs: a
-    progress.csv (or its folder) or {label: path}. smooth: moving-average window in
-    iterations. Columns a run lacks are skipped."""
+    success per rollout, returns per rollout), one line per run and column. runs: {label:
+    {column: (rows,)}} as cfohlr.analysis.progress.read_progress gives them. smooth:
+    moving-average window in iterations. Columns a run lacks are skipped."""
     from plotly.subplots import make_subplots
 
-    if not isinstance(runs, Mapping):
-        runs = {Path(runs).name or "run": runs}
-    data = {label: read_progress(path) for label, path in runs.items()}
+    data = dict(runs)
     fig = make_subplots(rows=len(panels), cols=1, shared_xaxes=True, vertical_spacing=0.08,
                         subplot_titles=[", ".join(p) for p in panels])
     dashes = ["solid", "dash", "dot", "dashdot", "longdash"]
@@ -184,8 +150,6 @@ def latent_holistic_figure(latents: LatentSet, method: str = "tsne", steps: str 
                            stride: int = 10, seed: int = 0) -> go.Figure:
     """Holistic view: every category's latents, coloured by category, with centroids; the title
     carries the silhouette by category (computed on z, not on the 2-D embedding)."""
-    from cfohlr.analysis.latents import embed_2d, latent_scores
-
     x, ep, t = latents.points(steps, stride)
     xy = embed_2d(x, method, seed)
     scores = latent_scores(latents, steps, stride)
@@ -200,8 +164,6 @@ def latent_holistic_figure(latents: LatentSet, method: str = "tsne", steps: str 
 def latent_local_figure(latents: LatentSet, category: str, method: str = "tsne",
                         steps: str = "all", stride: int = 10, seed: int = 0) -> go.Figure:
     """Local view: one category's latents coloured by instance (goal)."""
-    from cfohlr.analysis.latents import embed_2d, latent_scores
-
     if category not in latents.categories:
         raise ValueError(f"no latents of {category!r}; have {sorted(set(latents.categories))}")
     x, ep, t = latents.points(steps, stride)
@@ -326,172 +288,3 @@ def trajectory_figure(rec: Recording, body: str = "hand") -> go.Figure:
                                marker={"size": 3, "color": "black"}))
     return _layout(fig, f"{body} trajectory, {rec.meta.get('task_id')}",
                    scene={"aspectmode": "data"})
-
-
-# --------------------------------------------------------------------------------------------
-# Export
-
-
-def find_browser() -> str | None:
-    """A Chromium for kaleido: $BROWSER_PATH if it exists, else /usr/bin/chromium or one on PATH."""
-    env = os.environ.get("BROWSER_PATH")
-    if env and Path(env).exists():
-        return env
-    for name in _BROWSER_CANDIDATES:
-        path = shutil.which(name) if not name.startswith("/") else (name if Path(name).exists()
-                                                                       else None)
-        if path:
-            return path
-    return None
-
-
-@dataclass
-class ExportReport:
-    """What export_figures wrote."""
-
-    written: list[Path] = field(default_factory=list)
-    html: list[Path] = field(default_factory=list)
-    browser: str | None = None
-    reason: str | None = None
-    """Why static images were not written (no browser, kaleido failed), else None."""
-    notes: list[str] = field(default_factory=list)
-
-    def describe(self) -> list[str]:
-        lines = [f"wrote {p}" for p in self.written + self.html]
-        if self.reason:
-            lines.append(f"no PNG/SVG/PDF: {self.reason}; wrote self-contained HTML instead")
-        lines += [f"note: {n}" for n in self.notes]
-        return lines
-
-
-def export_figures(figs: Mapping[str, go.Figure], out: str | Path,
-                   formats: Sequence[str] = FORMATS, scale: float = 2.0,
-                   html: bool = False) -> ExportReport:
-    """Write every figure as OUT/NAME.FORMAT in one kaleido session (one browser start).
-    Without a browser (or if kaleido fails) writes OUT/NAME.html (plotly.js inlined) and says
-    why; html=True writes the HTML as well."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    bad = [f for f in formats if f not in FORMATS]
-    if bad:
-        raise ValueError(f"unknown format(s) {bad}; choose from {', '.join(FORMATS)}")
-    report = ExportReport(browser=find_browser())
-    if not figs:
-        return report
-    # No formats asked: HTML only (html=True), nothing for kaleido to do.
-    if formats and report.browser is None:
-        report.reason = ("no Chromium found (kaleido needs one: install chromium, or set "
-                         "BROWSER_PATH to a Chrome/Chromium executable)")
-    elif formats:
-        os.environ["BROWSER_PATH"] = report.browser  # choreographer reads it at launch
-        import plotly.io as pio
-
-        items = [(name, fig, fmt) for name, fig in figs.items() for fmt in formats]
-        try:
-            pio.write_images([f for _, f, _ in items],
-                             [out / f"{n}.{fmt}" for n, _, fmt in items],
-                             format=[fmt for _, _, fmt in items], scale=scale)
-            report.written = [out / f"{n}.{fmt}" for n, _, fmt in items]
-        except Exception as e:  # noqa: BLE001  (kaleido/choreographer raise many types)
-            report.reason = f"kaleido failed with {report.browser} ({type(e).__name__}: {e})"
-    if report.reason is not None or html:
-        for name, fig in figs.items():
-            path = out / f"{name}.html"
-            fig.write_html(path, include_plotlyjs=True, full_html=True)
-            report.html.append(path)
-    return report
-
-
-def export_paper_set(checkpoint: str | Path, out: str | Path, *,
-                     formats: Sequence[str] = FORMATS, latents: bool = True,
-                     latent_goals: int = 3, latent_split: str = "train",
-                     method: str = "tsne", horizon: int | None = None,
-                     episode_task: str | None = None, html: bool = False) -> ExportReport:
-    """The paper's figure set for one checkpoint: learning curves (progress.csv), success per
-    task (eval.json), expert gates per instruction (gated variants), latents by category and by
-    instance (collected and cached), and one recorded episode. Parts whose inputs are missing
-    are skipped with a note. Writes OUT/index.json listing files and notes."""
-    from cfohlr import checkpoint as ckpt_io
-    from cfohlr.analysis import gates, replay
-    from cfohlr.analysis import latents as lat_mod
-    from cfohlr.evaluate import EvaluationError, is_stale, read_eval
-
-    ck = ckpt_io.load(checkpoint, device="cpu")
-    figs: dict[str, go.Figure] = {}
-    notes: list[str] = []
-    run_folder = Path(checkpoint)
-    try:
-        figs["learning_curves"] = learning_curves_figure(
-            {ck.cfg.variant: run_folder if (run_folder / "progress.csv").exists() else ck.path})
-    except (FileNotFoundError, ValueError) as e:
-        notes.append(f"learning curves skipped: {e}")
-    try:
-        report = read_eval(ck.path)
-        if is_stale(report, ck.meta):
-            notes.append(f"eval.json is from {report['checkpoint']['env_steps']} env steps, the "
-                         f"checkpoint has {ck.meta.get('env_steps')}: re-run cfohlr evaluate")
-        for split in report["splits"]:
-            figs[f"success_{split}"] = eval_figure(report, split)
-    except EvaluationError as e:
-        notes.append(f"success figure skipped: {e}")
-    try:
-        figs["gates"] = gate_heatmap_figure(gates.benchmark_gates(ck))
-    except gates.GateUnavailableError as e:
-        notes.append(f"gate figure skipped: {e}")
-    if latents:
-        ls = lat_mod.collect_latents(ck, split=latent_split, goals=latent_goals, horizon=horizon)
-        figs["latents_holistic"] = latent_holistic_figure(ls, method)
-        figs["latents_local"] = latent_local_figure(ls, ls.categories[0], method)
-        scores = lat_mod.latent_scores(ls)
-        (Path(out).mkdir(parents=True, exist_ok=True))
-        (Path(out) / "latent_scores.json").write_text(json.dumps(scores.to_dict(), indent=1))
-    from cfohlr.tasks import load_benchmark
-
-    task = episode_task or f"test:{load_benchmark(ck.cfg.env).test_tasks[0].task_id}"
-    rec = replay.record_episode(ck, task, horizon=horizon)
-    figs["episode"] = episode_figure(rec)
-    figs["trajectory"] = trajectory_figure(rec)
-    result = export_figures(figs, out, formats, html=html)
-    result.notes = notes + result.notes
-    index = {"checkpoint": str(ck.path), "figures": sorted(figs),
-             "files": [str(p) for p in result.written + result.html],
-             "browser": result.browser, "reason": result.reason, "notes": result.notes}
-    (Path(out) / "index.json").write_text(json.dumps(index, indent=1))
-    return result
-
-
-def main(argv: list[str]) -> int:
-    """`cfohlr export-figures CKPT --out DIR`."""
-    import argparse
-    import sys
-
-    from cfohlr import checkpoint as ckpt_io
-    from cfohlr.rollout import TaskSelectionError
-
-    parser = argparse.ArgumentParser(
-        prog="cfohlr export-figures",
-        description="Write the paper's figure set for a checkpoint as PNG, SVG and PDF "
-                    "(self-contained HTML where no Chromium exists).")
-    parser.add_argument("checkpoint", help="checkpoint or run folder")
-    parser.add_argument("--out", required=True, help="folder for the figures")
-    parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=FORMATS)
-    parser.add_argument("--no-latents", action="store_true", help="skip the latent views")
-    parser.add_argument("--latent-goals", type=int, default=3, help="instances per class")
-    parser.add_argument("--latent-split", default="train", choices=("train", "test"))
-    parser.add_argument("--method", default="tsne", choices=("tsne", "pca"))
-    parser.add_argument("--horizon", type=int, default=None,
-                        help="rollout length of the collected episodes (default: checkpoint's)")
-    parser.add_argument("--task", default=None, help="task of the recorded episode")
-    parser.add_argument("--html", action="store_true", help="also write interactive HTML")
-    args = parser.parse_args(argv)
-    try:
-        result = export_paper_set(args.checkpoint, args.out, formats=args.formats,
-                                  latents=not args.no_latents, latent_goals=args.latent_goals,
-                                  latent_split=args.latent_split, method=args.method,
-                                  horizon=args.horizon, episode_task=args.task, html=args.html)
-    except (ckpt_io.CheckpointError, TaskSelectionError, ValueError) as e:
-        print(f"cfohlr export-figures: {e}", file=sys.stderr)
-        return 1
-    for line in result.describe():
-        print(line)
-    return 0
