@@ -27,6 +27,7 @@ import json
 import os
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ import numpy as np
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import stats
 from cfohlr.rollout import TaskSelectionError, open_sampler, run_meta_episodes, select_tasks
+from cfohlr.tasks import Benchmark, TaskSpec, load_benchmark
 
 SCHEMA = "cfohlr-eval"
 SCHEMA_VERSION = 1
@@ -64,22 +66,50 @@ def check_benchmark(ck: ckpt_io.Checkpoint, benchmark: str | None) -> str:
     return trained
 
 
-def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: str = "test",
-                        goals: int = 40, seeds: Sequence[int] = (0,), deterministic: bool = True,
-                        classes: Sequence[str] | None = None, horizon: int | None = None,
-                        n_envs: int | None = None, n_workers: int | None = None,
-                        benchmark: str | None = None, device: str = "cpu",
-                        progress: bool | Callable[[int], Any] = True, write: bool = True,
-                        command: str | None = None) -> dict[str, Any]:
-    """Evaluate one checkpoint; returns the eval.json dict (written into the checkpoint folder
-    when write). goals: instances per class (the first `goals`; clamped to what a class has,
-    with a note); seeds: evaluation seeds (policy noise when not deterministic). progress:
-    a tqdm bar (True), none (False), or a callable receiving the env steps of every step."""
-    from cfohlr.language import embed_instructions
-    from cfohlr.tasks import load_benchmark
+@dataclass(frozen=True)
+class EvaluationPlan:
+    """What an evaluation of one checkpoint runs, its inputs validated (plan_evaluation)."""
 
-    ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
-                                                                                 device=device)
+    benchmark: Benchmark
+    tasks: dict[str, tuple[TaskSpec, ...]]
+    """{split: tasks}, in evaluation order; a split with none of `classes` is left out."""
+    goals: int
+    """Instances per class asked for (a class may have fewer; see notes)."""
+    seeds: list[int]
+    deterministic: bool
+    classes: list[str] | None
+    horizon: int
+    """Steps per rollout."""
+    n_roll: int
+    notes: list[str]
+
+    @property
+    def env_steps(self) -> int:
+        """Env steps the evaluation takes: tasks x seeds x horizon x n_roll."""
+        return sum(len(t) for t in self.tasks.values()) * len(self.seeds) * self.horizon * self.n_roll
+
+
+@dataclass(frozen=True)
+class EvaluationRun:
+    """What run_evaluation measured: eval.json's "splits" and "episodes" blocks, and timing."""
+
+    splits: dict[str, Any]
+    """{split: {"classes": {class: ClassScore}, "mean": SplitScore}}."""
+    episodes: dict[str, Any]
+    """{split: {"task_id", "seed", "success" (E, n_roll), "return" (E, n_roll)}} as lists."""
+    env_steps: int
+    wall_time_s: float
+    layout: tuple[int, int] | None
+    """(n_envs, n_workers) of the samplers used; None when nothing ran."""
+
+
+def plan_evaluation(ck: ckpt_io.Checkpoint, *, split: str = "test", goals: int = 40,
+                    seeds: Sequence[int] = (0,), deterministic: bool = True,
+                    classes: Sequence[str] | None = None, horizon: int | None = None,
+                    benchmark: str | None = None) -> EvaluationPlan:
+    """Check an evaluation request against the checkpoint and choose its tasks: the first
+    `goals` instances of each class (all classes of the split(s), or `classes`), with a note
+    for every class that has fewer. Raises EvaluationError with one line."""
     check_benchmark(ck, benchmark)
     splits = _splits(split)
     seeds = [int(s) for s in seeds] or [0]
@@ -110,19 +140,28 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
     if deterministic and len(seeds) > 1:
         notes.append("deterministic policy and deterministic Meta-World resets: every seed "
                      "repeats the same episodes")
+    return EvaluationPlan(bench, tasks_by_split, int(goals), seeds, bool(deterministic),
+                          None if classes is None else list(classes),
+                          horizon or ck.cfg.env.horizon, ck.cfg.env.n_roll, notes)
 
-    instr, _ = embed_instructions(ck.cfg, bench.instructions)
+
+def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int | None = None,
+                   n_workers: int | None = None,
+                   progress: bool | Callable[[int], Any] = True) -> EvaluationRun:
+    """Run the plan's meta-episodes (one per task and seed, through cfohlr.rollout) and score
+    them per class and split. progress: a tqdm bar (True), none (False), or a callable
+    receiving the env steps of every step."""
+    from cfohlr.language import embed_instructions
+
+    instr, _ = embed_instructions(ck.cfg, plan.benchmark.instructions)
     instr = instr if ck.cfg.use_language else None
     obs_rms = ck.obs_rms if ck.cfg.ppo.norm_obs else None
-    H = horizon or ck.cfg.env.horizon
-    n_roll = ck.cfg.env.n_roll
-    total = sum(len(t) for t in tasks_by_split.values()) * len(seeds) * H * n_roll
     bar = None
     update = progress if callable(progress) else None
     if progress is True:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True,
+        bar = tqdm(total=plan.env_steps, unit="step", unit_scale=True, dynamic_ncols=True,
                    desc=f"eval {ck.meta.get('variant')} s{ck.meta.get('seed')}")
         update = bar.update
     t0 = time.perf_counter()
@@ -131,13 +170,13 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
     out_splits: dict[str, Any] = {}
     episodes: dict[str, Any] = {}
     try:
-        for s, tasks in tasks_by_split.items():
+        for s, tasks in plan.tasks.items():
             succ, ret, ids, seed_col = [], [], [], []
-            for seed in seeds:
+            for seed in plan.seeds:
                 with open_sampler(ck.cfg, len(tasks), n_envs=n_envs, n_workers=n_workers,
-                                  horizon=H, seed=seed) as sampler:
+                                  horizon=plan.horizon, seed=seed) as sampler:
                     res = run_meta_episodes(ck.agent, tasks, sampler, instr, obs_rms,
-                                            deterministic=deterministic, seed=seed,
+                                            deterministic=plan.deterministic, seed=seed,
                                             progress=update)
                 layout = (sampler.n_envs, sampler.n_workers)
                 env_steps += res.env_steps
@@ -153,37 +192,64 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
     finally:
         if bar is not None:
             bar.close()
-    wall = time.perf_counter() - t0
-    report = {
+    return EvaluationRun(out_splits, episodes, env_steps, time.perf_counter() - t0, layout)
+
+
+def assemble_report(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, run: EvaluationRun, *,
+                    n_envs: int | None = None, n_workers: int | None = None,
+                    command: str | None = None) -> dict[str, Any]:
+    """The eval.json dict (schema in the module docstring) of a planned and run evaluation;
+    n_envs / n_workers are what was asked, recorded when nothing ran."""
+    wall = run.wall_time_s
+    return {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "checkpoint": {"path": str(ck.path), "variant": ck.meta.get("variant", ck.cfg.variant),
-                       "benchmark": ck.meta.get("benchmark", bench.name),
+                       "benchmark": ck.meta.get("benchmark", plan.benchmark.name),
                        "seed": ck.meta.get("seed"), "iteration": ck.meta.get("iteration"),
                        "env_steps": ck.meta.get("env_steps"), "saved_at": ck.meta.get("saved_at")},
-        "settings": {"splits": list(tasks_by_split), "goals": int(goals), "seeds": seeds,
-                     "deterministic": bool(deterministic),
-                     "policy": "mean action" if deterministic else "sampled",
-                     "horizon": H, "n_roll": n_roll,
-                     "classes": None if classes is None else list(classes),
-                     "n_envs": layout[0] if layout else n_envs,
-                     "n_workers": layout[1] if layout else n_workers,
+        "settings": {"splits": list(plan.tasks), "goals": plan.goals, "seeds": plan.seeds,
+                     "deterministic": plan.deterministic,
+                     "policy": "mean action" if plan.deterministic else "sampled",
+                     "horizon": plan.horizon, "n_roll": plan.n_roll,
+                     "classes": plan.classes,
+                     "n_envs": run.layout[0] if run.layout else n_envs,
+                     "n_workers": run.layout[1] if run.layout else n_workers,
                      "device": str(ck.cfg.device),
                      "command": command},
-        "splits": out_splits,
-        "episodes": episodes,
-        "timing": {"wall_time_s": round(wall, 3), "env_steps": int(env_steps),
-                   "steps_per_s": round(env_steps / wall, 1) if wall > 0 else None},
-        "notes": notes,
+        "splits": run.splits,
+        "episodes": run.episodes,
+        "timing": {"wall_time_s": round(wall, 3), "env_steps": int(run.env_steps),
+                   "steps_per_s": round(run.env_steps / wall, 1) if wall > 0 else None},
+        "notes": list(plan.notes),
     }
-    validate_eval(report)
+
+
+def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: str = "test",
+                        goals: int = 40, seeds: Sequence[int] = (0,), deterministic: bool = True,
+                        classes: Sequence[str] | None = None, horizon: int | None = None,
+                        n_envs: int | None = None, n_workers: int | None = None,
+                        benchmark: str | None = None, device: str = "cpu",
+                        progress: bool | Callable[[int], Any] = True, write: bool = True,
+                        command: str | None = None) -> dict[str, Any]:
+    """Evaluate one checkpoint; returns the eval.json dict (written into the checkpoint folder
+    when write). goals: instances per class (the first `goals`; clamped to what a class has,
+    with a note); seeds: evaluation seeds (policy noise when not deterministic). progress:
+    a tqdm bar (True), none (False), or a callable receiving the env steps of every step."""
+    ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
+                                                                                 device=device)
+    plan = plan_evaluation(ck, split=split, goals=goals, seeds=seeds, deterministic=deterministic,
+                           classes=classes, horizon=horizon, benchmark=benchmark)
+    run = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress)
+    report = validate_eval(assemble_report(ck, plan, run, n_envs=n_envs, n_workers=n_workers,
+                                           command=command))
     if write:
         write_eval(ck.path / EVAL_FILE, report)
     return report
 
 
-def _count_by_class(tasks) -> dict[str, int]:
+def _count_by_class(tasks: Sequence[TaskSpec]) -> dict[str, int]:
     out: dict[str, int] = {}
     for t in tasks:
         out[t.category] = out.get(t.category, 0) + 1
@@ -360,71 +426,3 @@ def format_table(summary: dict[str, Any], iqm: bool = False) -> str:
             lines.append(f"{c:<{width}} " + " ".join(f"{x:>{cell}}" for x in cells))
     return "\n".join(lines)
 
-
-# --------------------------------------------------------------------------------------------
-# Command line
-
-
-def main(argv: list[str]) -> int:
-    """`cfohlr evaluate CKPT... [options]`."""
-    import argparse
-    import shlex
-    import sys
-
-    parser = argparse.ArgumentParser(
-        prog="cfohlr evaluate",
-        description="Zero-shot evaluation: success and return per task class and rollout. "
-                    "Writes eval.json into each checkpoint folder and prints a table; several "
-                    "checkpoints of one variant (training seeds) get mean and 95%% t-interval.")
-    parser.add_argument("checkpoints", nargs="+", help="checkpoint or run folders")
-    parser.add_argument("--split", default="test", choices=SPLIT_CHOICES)
-    parser.add_argument("--goals", type=int, default=40,
-                        help="goals (instances) per task class, the first N (default 40)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
-                        help="evaluation seeds (policy noise with --stochastic; default 0)")
-    parser.add_argument("--stochastic", action="store_true",
-                        help="sample actions (default: the mean action)")
-    parser.add_argument("--classes", nargs="+", default=None, help="only these task classes")
-    parser.add_argument("--horizon", type=int, default=None,
-                        help="steps per rollout (default: the checkpoint's, 500 for Meta-World)")
-    parser.add_argument("--n-envs", type=int, default=None, help="envs stepped together")
-    parser.add_argument("--n-workers", type=int, default=None, help="sampler worker processes")
-    parser.add_argument("--benchmark", default=None,
-                        help="refuse checkpoints not trained on this benchmark")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--iqm", action="store_true",
-                        help="also report the IQM with 95%% bootstrap intervals")
-    parser.add_argument("--summary", default=None, help="also write the across-run summary JSON")
-    parser.add_argument("--no-write", action="store_true", help="do not write eval.json")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    command = "cfohlr evaluate " + " ".join(shlex.quote(a) for a in argv)
-    reports = []
-    try:
-        for path in args.checkpoints:
-            report = evaluate_checkpoint(
-                path, split=args.split, goals=args.goals, seeds=args.seeds,
-                deterministic=not args.stochastic, classes=args.classes, horizon=args.horizon,
-                n_envs=args.n_envs, n_workers=args.n_workers, benchmark=args.benchmark,
-                device=args.device, progress=not args.quiet, write=not args.no_write,
-                command=command)
-            for note in report["notes"]:
-                print(f"note: {note}", file=sys.stderr)
-            if not args.no_write:
-                print(f"wrote {Path(report['checkpoint']['path']) / EVAL_FILE}", file=sys.stderr)
-            reports.append(report)
-        summaries = []
-        for group in group_reports(reports).values():
-            summary = aggregate(group, with_iqm=args.iqm)
-            summaries.append(summary)
-            print(format_table(summary))
-            if args.iqm:
-                print(format_table(summary, iqm=True))
-            print()
-    except (EvaluationError, ckpt_io.CheckpointError, TaskSelectionError) as e:
-        print(f"cfohlr evaluate: {e}", file=sys.stderr)
-        return 1
-    if args.summary:
-        Path(args.summary).write_text(json.dumps(summaries[0] if len(summaries) == 1 else summaries,
-                                                 indent=1))
-    return 0

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.cli.evaluate import main
 from cfohlr.config import preset
 from cfohlr.evaluate import (
     SCHEMA_VERSION,
@@ -19,7 +20,7 @@ from cfohlr.evaluate import (
     evaluate_checkpoint,
     format_table,
     is_stale,
-    main,
+    plan_evaluation,
     read_eval,
     validate_eval,
     write_eval,
@@ -195,6 +196,15 @@ def test_more_goals_than_exist_are_clamped_with_a_note(ckpt):
     r = evaluate_checkpoint(ckpt, split="test", goals=9, horizon=3, progress=False, write=False)
     assert r["splits"]["test"]["classes"]["reach-v3"]["n_goals"] == 4  # smoke keeps 4
     assert any("fewer than 9 goals" in n for n in r["notes"])
+
+
+def test_a_plan_chooses_tasks_and_counts_steps_without_running(ckpt):
+    plan = plan_evaluation(ckpt_io.load(ckpt), split="both", goals=9, seeds=(0, 1), horizon=3)
+    assert list(plan.tasks) == ["train", "test"] and plan.seeds == [0, 1]
+    assert [len(t) for t in plan.tasks.values()] == [4, 4]  # smoke keeps 4 goals
+    assert plan.env_steps == 8 * 2 * 3 * 2  # tasks x seeds x H x n_roll
+    assert any("fewer than 9 goals" in n for n in plan.notes)
+    assert any("every seed repeats" in n for n in plan.notes)
 
 
 @pytest.mark.parametrize("kwargs, match", [

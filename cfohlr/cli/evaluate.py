@@ -1,0 +1,86 @@
+"""`cfohlr evaluate CKPT... [options]`: zero-shot tables, eval.json per checkpoint."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from cfohlr import checkpoint as ckpt_io
+from cfohlr.evaluate import (
+    EVAL_FILE,
+    SPLIT_CHOICES,
+    EvaluationError,
+    aggregate,
+    evaluate_checkpoint,
+    format_table,
+    group_reports,
+)
+from cfohlr.rollout import TaskSelectionError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cfohlr evaluate",
+        description="Zero-shot evaluation: success and return per task class and rollout. "
+                    "Writes eval.json into each checkpoint folder and prints a table; several "
+                    "checkpoints of one variant (training seeds) get mean and 95%% t-interval.")
+    parser.add_argument("checkpoints", nargs="+", help="checkpoint or run folders")
+    parser.add_argument("--split", default="test", choices=SPLIT_CHOICES)
+    parser.add_argument("--goals", type=int, default=40,
+                        help="goals (instances) per task class, the first N (default 40)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help="evaluation seeds (policy noise with --stochastic; default 0)")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="sample actions (default: the mean action)")
+    parser.add_argument("--classes", nargs="+", default=None, help="only these task classes")
+    parser.add_argument("--horizon", type=int, default=None,
+                        help="steps per rollout (default: the checkpoint's, 500 for Meta-World)")
+    parser.add_argument("--n-envs", type=int, default=None, help="envs stepped together")
+    parser.add_argument("--n-workers", type=int, default=None, help="sampler worker processes")
+    parser.add_argument("--benchmark", default=None,
+                        help="refuse checkpoints not trained on this benchmark")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--iqm", action="store_true",
+                        help="also report the IQM with 95%% bootstrap intervals")
+    parser.add_argument("--summary", default=None, help="also write the across-run summary JSON")
+    parser.add_argument("--no-write", action="store_true", help="do not write eval.json")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Evaluate each checkpoint, print one table per (benchmark, variant); 0 done, 1 failed."""
+    args = _parser().parse_args(argv)
+    command = "cfohlr evaluate " + " ".join(shlex.quote(a) for a in argv)
+    reports = []
+    try:
+        for path in args.checkpoints:
+            report = evaluate_checkpoint(
+                path, split=args.split, goals=args.goals, seeds=args.seeds,
+                deterministic=not args.stochastic, classes=args.classes, horizon=args.horizon,
+                n_envs=args.n_envs, n_workers=args.n_workers, benchmark=args.benchmark,
+                device=args.device, progress=not args.quiet, write=not args.no_write,
+                command=command)
+            for note in report["notes"]:
+                print(f"note: {note}", file=sys.stderr)
+            if not args.no_write:
+                print(f"wrote {Path(report['checkpoint']['path']) / EVAL_FILE}", file=sys.stderr)
+            reports.append(report)
+        summaries = []
+        for group in group_reports(reports).values():
+            summary = aggregate(group, with_iqm=args.iqm)
+            summaries.append(summary)
+            print(format_table(summary))
+            if args.iqm:
+                print(format_table(summary, iqm=True))
+            print()
+    except (EvaluationError, ckpt_io.CheckpointError, TaskSelectionError) as e:
+        print(f"cfohlr evaluate: {e}", file=sys.stderr)
+        return 1
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(summaries[0] if len(summaries) == 1 else summaries,
+                                                 indent=1))
+    return 0
