@@ -16,7 +16,7 @@ Runs one meta-episode per train goal (mean actions unless --stochastic) and prin
 - how much of the goal a linear read-out of the belief (posterior mean and log-variance) gives:
   leave-one-out least squares from the belief after 50 / 500 / 1000 steps to the goal, as a
   mean error in metres against always predicting the mean goal;
-- for an agent with a task decoder (vae.task_loss_coef > 0), how far the decoder's goal estimate
+- for an agent with a task decoder (--experimental.task-decoder.coef > 0), how far the decoder's goal estimate
   at the posterior mean is from the goal after 1 / 50 / 500 / 1000 steps (what a
   "posterior+goal" policy is given), against where the policy took the hand.
 """
@@ -116,7 +116,7 @@ def main() -> None:
         for t in (1, 50, H, 2 * H):
             with torch.no_grad():  # feats[..., :L] is the (moment-matched) posterior mean
                 g = agent.task_decoder(torch.as_tensor(res.feats[:, t, :L]).float())
-                g = (g * agent.goal_std + agent.goal_mean).numpy()
+                g = (g * agent.task_decoder.goal_std + agent.task_decoder.goal_mean).numpy()
             d = np.linalg.norm(g - goals, axis=-1)
             print(f"decoded goal after {t:>4} steps: error mean {d.mean():.3f} m  median "
                   f"{np.median(d):.3f} m  <= 5 cm {np.mean(d <= 0.05):.0%}")

@@ -70,12 +70,6 @@ def fit(args: argparse.Namespace) -> None:
     n_train = n - args.held_out
     if args.truncate:
         data |= {k: data[k][: args.truncate] for k in SEQ_KEYS}
-    if args.hide_objects:  # as env.hide_objects would have logged them
-        from cfohlr.tasks.sampler import OBJECT_COLUMNS
-
-        for k in ("prev_obs", "next_obs"):
-            data[k] = data[k].clone()
-            data[k][..., OBJECT_COLUMNS] = 0.0
     if args.standardise:  # the VAE sees (s - mean) / std of the training episodes' states
         flat = data["prev_obs"][:, :n_train].reshape(-1, data["prev_obs"].shape[-1])
         mu, sd = flat.mean(0), flat.std(0).clamp_min(1e-2)
@@ -83,8 +77,7 @@ def fit(args: argparse.Namespace) -> None:
     cfg = preset("ml1")
     cfg = dataclasses.replace(
         cfg, variant="varibad",
-        vae=dataclasses.replace(cfg.vae, lr=args.lr, kl_weight=args.kl, updates_per_iter=1),
-        model=dataclasses.replace(cfg.model, reward_decoder_input=args.reward_input))
+        vae=dataclasses.replace(cfg.vae, lr=args.lr, kl_weight=args.kl, updates_per_iter=1))
     obs_dim, act_dim = data["prev_obs"].shape[-1], data["actions"].shape[-1]
     agent, _, _ = build_modules(cfg, obs_dim, act_dim, 384, 1)
     opt = torch.optim.Adam(agent.vae_parameters(), lr=args.lr)
@@ -96,7 +89,7 @@ def fit(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     losses = []
     for u in range(1, args.updates + 1):
-        losses.append(vae_update(agent, opt, buffer, cfg.vae, False, generator=gen)["vae/reward_loss"])
+        losses.append(vae_update(agent, opt, buffer, cfg, generator=gen)["vae/reward_loss"])
         if u % args.report_every == 0 or u == args.updates:
             p = probe(agent, data, n_train, args.probe_step)
             print(f"update {u}: train reward loss {np.mean(losses[-20:]):.3f} | held-out reward error "
@@ -121,10 +114,7 @@ def probe(agent, data: dict[str, torch.Tensor], n_train: int, step: int) -> dict
     idx = torch.arange(T).unsqueeze(0)
     dec = agent.reward_decoder
     r = data["rewards"][:, held]
-    if agent.reward_from_next_state:
-        obs, act = data["next_obs"][:, held], None
-    else:
-        obs, act = data["prev_obs"][:, held], data["actions"][:, held]
+    obs, act = data["prev_obs"][:, held], data["actions"][:, held]
     own = dec.decode_pairs(z.unsqueeze(0), obs, act, idx)
     other = dec.decode_pairs(z.roll(1, 0).unsqueeze(0), obs, act, idx)
     goals = data["goals"].numpy()
@@ -154,9 +144,6 @@ def main() -> None:
     f.add_argument("--probe-step", type=int, default=100, help="z_t after this many steps")
     f.add_argument("--report-every", type=int, default=100)
     f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--reward-input", choices=("transition", "next_state"), default="transition",
-                   help="model.reward_decoder_input")
-    f.add_argument("--hide-objects", action="store_true", help="zero the object columns first")
     f.add_argument("--standardise", action="store_true",
                    help="feed the VAE standardised states (per column, training episodes' stats)")
     args = parser.parse_args()

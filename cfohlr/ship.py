@@ -17,6 +17,7 @@ from eval.json, so a test can check that the card says what eval.json says.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import platform
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import experimental
 from cfohlr.evaluate import EVAL_FILE, evaluate_checkpoint, write_eval
 
 CARD_FILE = "card.md"
@@ -148,27 +150,15 @@ def _duration(seconds: float) -> str:
 
 
 def benchmark_label(config: dict[str, Any], meta: dict[str, Any]) -> str:
-    """"ml10", "ml1 (reach-v3)", plus what differs from the paper's setting, from a checkpoint's
-    config.json and meta.json: what card and report group by, so that runs of different settings
-    are never pooled."""
+    """"ml10", "ml1 (reach-v3)", plus the label of every experimental lever that is on, from a
+    checkpoint's config.json (any version) and meta.json: what card and report group by, so that
+    runs of different settings are never pooled."""
+    config = ckpt_io.upgrade_config(copy.deepcopy(config))
     env = config.get("env", {})
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
-    vae, ppo, model = config.get("vae") or {}, config.get("ppo") or {}, config.get("model") or {}
-    if env.get("goal_observable"):
-        bench += ", goal in the observation (oracle, nothing to infer)"
-    if env.get("hide_objects"):
-        bench += ", object positions hidden from the observation"
-    if vae.get("task_loss_coef", 0.0) > 0:
-        bench += ", encoder trained with the goal as a target (training only)"
-    if ppo.get("success_bonus", 0.0) > 0:
-        bench += ", success bonus in the policy's training reward"
-    if ppo.get("target_distance_coef", 0.0) > 0:
-        bench += ", goal-distance penalty in the policy's training reward"
-    if model.get("policy_belief") == "posterior+goal":
-        bench += ", policy reads the decoded goal estimate"
-    return bench
+    return ", ".join([bench, *experimental.labels(config.get("experimental"))])
 
 
 def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
@@ -199,14 +189,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
     wall_text = (f"{_duration(float(wall))} (time spent in training iterations, summed over "
                  "resumed sessions)" if wall is not None else "not recorded")
     env_steps = int(meta.get("env_steps", 0))
-    freeze = cfg.train.freeze_encoder_at
-    schedule = (f"; task encoder frozen from {freeze:,} env steps on, the policy alone trained "
-                "after" if freeze is not None and freeze < env_steps else "")
-    std_from = cfg.train.anneal_action_std_from
-    if std_from is not None and std_from < env_steps:
-        schedule += (f"; action std capped from {std_from:,} env steps on by a ceiling falling "
-                     f"log-linearly to {cfg.train.final_action_std:g} at "
-                     f"{cfg.train.total_env_steps:,}")
+    schedule = ""
     if cfg.ppo.anneal_lr:
         schedule += (f"; PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0 over "
                      f"{cfg.train.total_env_steps:,} env steps")
@@ -222,20 +205,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
-        *([f"| goal supervision | the task encoder was also trained to decode each train task's "
-           f"hidden goal position from z (`vae.task_loss_coef` = {cfg.vae.task_loss_coef:g}, "
-           "VariBAD's decode_task); the policy never saw the goal"
-           + (", only the decoder's estimate of it from the belief (`model.policy_belief` = "
-              "\"posterior+goal\")" if cfg.model.policy_belief == "posterior+goal" else "")
-           + ", and evaluation ran without it |"]
-          if cfg.vae.task_loss_coef > 0 else []),
-        *([f"| policy reward | Meta-World's reward + {cfg.ppo.success_bonus:g} per step at which the "
-           "env reported success (`ppo.success_bonus`), in training only; the VAE reconstructed "
-           "the raw reward, and the returns below are raw |"] if cfg.ppo.success_bonus > 0 else []),
-        *([f"| policy reward | Meta-World's reward - {cfg.ppo.target_distance_coef:g} x the distance "
-           "(m) of what the task moves to the hidden goal (`ppo.target_distance_coef`), per step, "
-           "in training only; the VAE reconstructed the raw reward, and the returns below are raw |"]
-          if cfg.ppo.target_distance_coef > 0 else []),
+        *[f"| {field} | {text} |" for field, text in experimental.card_rows(cfg.experimental)],
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",
         f"| machine | {machine.replace('|', '/')} |",

@@ -166,15 +166,15 @@ def test_open_sampler_balances_batches():
     with open_sampler(cfg, 5, n_envs=4, n_workers=0, horizon=7) as s:
         assert (s.n_envs, s.horizon, s.n_roll) == (3, 7, cfg.env.n_roll)  # 3 + 2, not 4 + 1
     with open_sampler(cfg, 1) as s:
-        assert s.n_envs == 1 and s.n_workers == 0 and not s.hide_objects
+        assert s.n_envs == 1 and s.n_workers == 0 and not s.goal_observable
 
 
 def test_open_sampler_observes_as_the_checkpoint_was_trained():
+    from cfohlr.experimental import oracle as oracle_lever
+
     base = preset("smoke")
-    cfg = dataclasses.replace(base, env=dataclasses.replace(base.env, hide_objects=True))
-    with open_sampler(cfg, 2, n_workers=0, horizon=7) as s:
-        assert s.hide_objects and not s.goal_observable
-    oracle = dataclasses.replace(base, env=dataclasses.replace(base.env, goal_observable=True))
+    oracle = dataclasses.replace(base, experimental=dataclasses.replace(
+        base.experimental, oracle=oracle_lever.Settings(goal_observable=True)))
     with open_sampler(oracle, 2, n_workers=0, horizon=7) as s:
         s.set_tasks(load_benchmark(oracle.env).train_tasks[:2])
         assert np.all(np.abs(s.reset()[:, -3:]).sum(1) > 0)  # the goal is in the observation

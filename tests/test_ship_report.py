@@ -86,41 +86,30 @@ def test_card_numbers_equal_eval_json(shipped: Path) -> None:
     assert "hundreds of millions" in card and "not a paper-level result" in card
 
 
-def test_card_names_schedules_goal_decoding_and_reward_changes(shipped: Path) -> None:
+def test_card_names_the_lr_schedule_and_every_experimental_lever(shipped: Path) -> None:
+    """anneal_lr (a core knob) in the env-steps row; each lever that is on gets its own card row
+    and its label in the title, read from the registry (cfohlr.experimental)."""
+    from cfohlr.experimental import encoder_freeze, oracle, task_decoder
+
     ck = ckpt_io.load(shipped)
     rep = read_eval(shipped)
     kw = {"name": "x", "machine": "m", "eval_command": "c"}
-    assert "frozen" not in ship.write_card(ck, rep, shipped, **kw)
-    cfg = dataclasses.replace(ck.cfg, train=dataclasses.replace(ck.cfg.train, freeze_encoder_at=40))
-    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
-    assert "task encoder frozen from 40 env steps on" in card
-    assert "learning rate decayed" not in card
-    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, anneal_lr=True))
+    plain = ship.write_card(ck, rep, shipped, **kw)
+    assert "learning rate decayed" not in plain and "experimental" not in plain
+    cfg = dataclasses.replace(ck.cfg, ppo=dataclasses.replace(ck.cfg.ppo, anneal_lr=True))
     card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
     assert f"PPO learning rate decayed linearly from {cfg.ppo.lr:g} to 0" in card
-    assert "goal supervision" not in card
-    cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, task_loss_coef=0.5))
-    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
-    assert "| goal supervision | " in card and "`vae.task_loss_coef` = 0.5" in card
-    assert "action std capped" not in card and "| policy reward |" not in card
-    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, success_bonus=10.0),
-                              train=dataclasses.replace(cfg.train, anneal_action_std_from=20,
-                                                        final_action_std=0.1))
-    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
-    assert "action std capped from 20 env steps on" in card and "to 0.1 at" in card
-    assert "| policy reward | Meta-World's reward + 10 per step" in card
-    assert "success bonus in the policy's training reward" in card  # in the title's benchmark label
-    assert "target_distance_coef" not in card
-    penalised = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, target_distance_coef=20.0))
-    card = ship.write_card(dataclasses.replace(ck, cfg=penalised), rep, shipped, **kw)
-    assert "| policy reward | Meta-World's reward - 20 x the distance" in card
-    assert "goal-distance penalty in the policy's training reward" in card
-    assert "decoder's estimate" not in card
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
-                                                             policy_belief="posterior+goal"))
-    card = ship.write_card(dataclasses.replace(ck, cfg=cfg), rep, shipped, **kw)
-    assert "only the decoder's estimate of it from the belief" in card
-    assert "policy reads the decoded goal estimate" in card
+    levers = dataclasses.replace(cfg.experimental, task_decoder=task_decoder.Settings(0.5),
+                                 encoder_freeze=encoder_freeze.Settings(40),
+                                 oracle=oracle.Settings(True))
+    card = ship.write_card(dataclasses.replace(ck, cfg=dataclasses.replace(cfg, experimental=levers)),
+                           rep, shipped, **kw)
+    assert "| goal supervision | " in card and "`--experimental.task-decoder.coef` = 0.5" in card
+    assert "| encoder schedule | the task encoder and decoders stopped training at 40 env steps" in card
+    assert "| oracle | the goal was in the observation" in card
+    title = card.splitlines()[0]
+    for lever in (oracle, task_decoder, encoder_freeze):
+        assert lever.label(getattr(levers, lever.NAME)) in title
 
 
 def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:
@@ -413,16 +402,20 @@ def test_workbench_opens_on_the_best_shipped_checkpoint(shipped: Path, tmp_path:
     assert at.sidebar.selectbox[0].value == str(best.resolve())
 
 
-def test_benchmark_label_names_observation_changes() -> None:
-    """Card and report group and label checkpoints by this: an oracle or a goal-supervised run is
-    never pooled with paper-setting seeds of the same variant."""
+def test_benchmark_label_names_every_lever_of_any_config_layout() -> None:
+    """Card and report group and label checkpoints by this: a run with a lever on is never
+    pooled with paper-setting seeds of the same variant, in today's config.json layout and in
+    the layout before the redesign (levers in their old sections)."""
     from cfohlr.ship import benchmark_label
 
     env = {"benchmark": "ml1", "ml1_class": "reach-v3"}
     assert benchmark_label({"env": env}, {}) == "ml1 (reach-v3)"
     assert benchmark_label({"env": {"benchmark": "ml10"}}, {"benchmark": "ml10"}) == "ml10"
-    oracle = benchmark_label({"env": env | {"goal_observable": True}}, {})
-    assert "oracle" in oracle
+    oracle_new = benchmark_label({"env": env, "experimental": {"oracle": {"goal_observable": True}}}, {})
+    oracle_old = benchmark_label({"env": env | {"goal_observable": True}}, {})
+    assert oracle_new == oracle_old and "oracle" in oracle_new
     supervised = benchmark_label({"env": env, "vae": {"task_loss_coef": 1.0}}, {})
     assert "goal as a target" in supervised
     assert benchmark_label({"env": env, "vae": {"task_loss_coef": 0.0}}, {}) == "ml1 (reach-v3)"
+    frozen = benchmark_label({"env": env, "experimental": {"encoder_freeze": {"at_env_steps": 5}}}, {})
+    assert "frozen from 5 env steps" in frozen

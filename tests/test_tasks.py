@@ -156,5 +156,5 @@ def test_task_goals_refuse_a_task_without_metaworld_data():
     from cfohlr.tasks.goals import task_goals
 
     fake = TaskSpec("goal-bandit", 0, 0, "train", "move to the hidden goal", None)
-    with pytest.raises(ValueError, match="task_loss_coef"):
+    with pytest.raises(ValueError, match="task-decoder.coef 0"):
         task_goals([fake])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -93,11 +94,15 @@ def is_oracle(path: Path) -> bool:
     """True when the checkpoint's config.json shows the goal in the observation."""
     import json
 
+    from cfohlr import experimental
+    from cfohlr.experimental import oracle
+
     try:
-        env = json.loads((ckpt_io.resolve(path) / "config.json").read_text()).get("env", {})
-    except (OSError, ValueError, AttributeError, ckpt_io.CheckpointError):
+        config = ckpt_io.upgrade_config(json.loads((ckpt_io.resolve(path) / "config.json").read_text()))
+        settings = experimental.settings_of(config.get("experimental"), oracle)
+    except (OSError, ValueError, AttributeError, TypeError, ckpt_io.CheckpointError):
         return False
-    return bool(isinstance(env, dict) and env.get("goal_observable"))
+    return oracle.goal_observable(settings)
 
 
 def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
@@ -134,6 +139,68 @@ def label(path: Path, roots: tuple[Path, ...] | None = None) -> str:
         parts = rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
         return f"{root.name}/{'/'.join(parts)}" if parts else root.name
     return str(path)
+
+
+EXPERIMENTS = "experiments"
+"""A shipped root's subfolder of research-lever runs: listed as their own group."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A checkpoint as the picker lists it: its group and its name within the group."""
+
+    path: Path
+    group: str
+    """The benchmark ("ML10", "ML1 reach-v3", "smoke"), or "experiments" for
+    checkpoints/experiments/*."""
+    name: str
+    """The full name: the folder under its root (runs keep their runs/ prefix)."""
+
+    @property
+    def title(self) -> str:
+        return f"{self.group} · {self.name}"
+
+
+@lru_cache(maxsize=512)
+def _benchmark(path: Path, stamp: float) -> str:
+    import json
+
+    try:
+        meta = ckpt_io.read_meta(path)
+    except ckpt_io.CheckpointError:
+        return "?"
+    bench = str(meta.get("benchmark", "?"))
+    if bench.lower() == "ml1":
+        try:
+            env = json.loads((path / "config.json").read_text()).get("env", {})
+            return f"ML1 {env.get('ml1_class', '')}".strip()
+        except (OSError, ValueError, AttributeError):
+            return "ML1"
+    return bench.upper() if bench.lower().startswith("ml") else bench
+
+
+def entry(path: Path, roots: tuple[Path, ...] | None = None) -> Entry:
+    """The picker's group and name of a checkpoint folder."""
+    group = _benchmark(path, stamp(path))
+    name = label(path, roots)
+    for root in roots if roots is not None else checkpoint_roots():
+        try:
+            rel = path.relative_to(root.resolve())
+        except ValueError:
+            continue
+        parts = rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
+        if root in shipped_roots(roots) and parts:
+            if parts[0] == EXPERIMENTS and len(parts) > 1:
+                group, parts = EXPERIMENTS, parts[1:]
+            name = "/".join(parts)
+        break
+    return Entry(path, group, name)
+
+
+def entries(found: list[Path], roots: tuple[Path, ...] | None = None) -> list[Entry]:
+    """The checkpoints grouped (benchmarks by name, then experiments) and sorted by name."""
+    out = [entry(p, roots) for p in found]
+    return sorted(out, key=lambda e: (e.group == EXPERIMENTS, e.group.lower(), e.name.lower()))
 
 
 def run_folder(path: Path) -> Path:

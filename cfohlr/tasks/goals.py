@@ -2,8 +2,9 @@
 observation leaves out, read from Meta-World as `env._target_pos` after `set_task` and `reset`
 (deterministic per task).
 
-Used only as the training target of the optional task decoder (`vae.task_loss_coef`, VariBAD's
-`decode_task`): the policy never sees it, and evaluation runs without it.
+Used only as the training target of the experimental task decoder
+(`cfohlr.experimental.task_decoder`, VariBAD's `decode_task`): the policy never sees it, and
+evaluation runs without it.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def task_goals(tasks: Sequence[TaskSpec]) -> np.ndarray:
         for i, spec in enumerate(tasks):
             if spec.task is None or spec.category not in ALL_V3_ENVIRONMENTS:
                 raise ValueError(f"task {spec.task_id} is not a Meta-World task, so it has no goal "
-                                 "position to decode; set vae.task_loss_coef to 0")
+                                 "position to decode; set --experimental.task-decoder.coef 0")
             env = envs.get(spec.category)
             if env is None:
                 env = envs[spec.category] = ALL_V3_ENVIRONMENTS[spec.category]()
