@@ -33,10 +33,13 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip check
 	touch $(STAMP)
 
+# lint-imports first: the import contracts of pyproject.toml ([tool.importlinter]).
 test: setup
+	$(VENV)/bin/lint-imports
 	$(VPY) -m pytest -q $(PYTEST_ARGS)
 
 test-all: setup
+	$(VENV)/bin/lint-imports
 	$(VPY) -m pytest -q -m '' $(PYTEST_ARGS)
 
 workbench: setup
