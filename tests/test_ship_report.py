@@ -289,6 +289,22 @@ def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tm
     assert "update_threads" not in text
 
 
+def test_report_lists_experiments_in_their_own_section(shipped: Path, tmp_path: Path) -> None:
+    base = tmp_path / "checkpoints"
+    fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
+    text, figures = report.build_report(base, tmp_path / "results.md")
+    assert "## Experiments" not in text and len(figures) == 1
+    fake_copy(shipped, base / report.EXPERIMENTS_DIR / "v0", "varibad", 0, 0.8)
+    text, figures = report.build_report(base, tmp_path / "results.md")
+    paper, experiments = text.split("\n## Experiments\n", 1)
+    assert "| varibad | 1 | test | 10.0 | 20.0 | 20.0 |" in paper  # never pooled
+    assert "| varibad | 1 | test | 40.0 | 80.0 | 80.0 |" in experiments
+    assert "\n### smoke (reach-v3)\n" in experiments
+    assert "[experiments/v0](checkpoints/experiments/v0/card.md)" in experiments
+    assert sorted(Path(f).name for f in figures) == [
+        "learning_curves-experiments-smoke-reach-v3.svg", "learning_curves-smoke-reach-v3.svg"]
+
+
 def test_report_overlapping_intervals_are_not_called_a_difference(shipped: Path, tmp_path: Path) -> None:
     base = tmp_path / "checkpoints"
     fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
