@@ -9,11 +9,16 @@ A checkpoint is a folder:
     progress.csv        optional: one row per training iteration
     eval.json, card.md  optional: written by `cfohlr evaluate` / by hand
 It is written to a temporary sibling folder and renamed into place, so a process killed in the
-middle of a save leaves the previous checkpoint loadable.
+middle of a save leaves the previous checkpoint loadable; `recover` finishes a save killed between
+its two renames. meta.json, written last, holds the sha256 of each tensor file, which `load`
+checks, and `load` refuses tensors that are not finite. A trainer holds `RunLock` on the
+checkpoint for the whole run (a `.NAME.lock` file beside it), so two never write one folder.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -35,10 +40,16 @@ from cfohlr.models.normalization import RewardScaler, RunningMeanStd
 FORMAT = "cfohlr-checkpoint"
 FORMAT_VERSION = 1
 REQUIRED = ("model.safetensors", "config.json", "meta.json")
+TENSOR_FILES = ("model.safetensors", "optim.pt", "vae_buffer.safetensors")
+"""The files whose sha256 meta.json's "checksums" holds."""
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be loaded; the message is one line saying what and how to fix."""
+
+
+class RunLockedError(CheckpointError):
+    """Another live process holds the lock of a checkpoint (a trainer writing it)."""
 
 
 @dataclass
@@ -101,19 +112,22 @@ def save(path: str | Path, cfg: Config, meta: dict[str, Any], agent: Agent, obs_
     tensors |= {f"obs_rms.{k}": v for k, v in obs_rms.state_dict().items()}
     tensors |= {f"reward_scaler.{k}": v for k, v in reward_scaler.state_dict().items()}
     save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, tmp / "model.safetensors")
-    (tmp / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-    full_meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "saved_at": time.time(), **meta}
-    (tmp / "meta.json").write_text(json.dumps(full_meta, indent=2))
     if optim_state is not None:
         torch.save(optim_state, tmp / "optim.pt")
     if resume_tensors:
         save_file({k: v.contiguous() for k, v in resume_tensors.items()}, tmp / "vae_buffer.safetensors")
+    (tmp / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     for name, src in (copy_in or {}).items():
         if Path(src).exists():
             shutil.copy2(src, tmp / name)
     for name in keep_files:
         if (path / name).exists() and not (tmp / name).exists():
             shutil.copy2(path / name, tmp / name)
+    # meta.json last: a folder with a readable meta.json whose checksums match is complete.
+    checksums = {name: _sha256(tmp / name) for name in TENSOR_FILES if (tmp / name).exists()}
+    full_meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "saved_at": time.time(), **meta,
+                 "checksums": checksums}
+    (tmp / "meta.json").write_text(json.dumps(full_meta, indent=2))
     _fsync_dir(tmp)
     if path.exists():
         if old.exists():
@@ -131,21 +145,149 @@ def _fsync_dir(folder: Path) -> None:
             os.fsync(fh.fileno())
 
 
-def recover(path: str | Path) -> Path:
-    """If a save was killed between its two renames, put the previous checkpoint back."""
+def _sha256(file: Path) -> str:
+    h = hashlib.sha256()
+    with open(file, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _complete(folder: Path) -> bool:
+    """Whether a checkpoint folder was written to its end: the required files, a CFOHLR
+    meta.json, and every checksum it lists matching (folders without checksums, from before
+    them, are not trusted: their meta.json was not written last)."""
+    if not folder.is_dir() or not all((folder / name).is_file() for name in REQUIRED):
+        return False
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+        sums = meta["checksums"]
+        return meta.get("format") == FORMAT and all(
+            (folder / name).is_file() and _sha256(folder / name) == digest
+            for name, digest in sums.items())
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
+def recover(path: str | Path, owner: bool = False) -> Path:
+    """Finish a save killed between its two renames (the checkpoint renamed to .NAME.old, the
+    new copy still .NAME.tmp): the new copy when it is complete, else the previous one, is put
+    back at `path`. Returns path. Only `owner` (the caller holds the checkpoint's RunLock) may
+    do so while a live trainer holds the lock: it may be between the renames right now."""
     path = Path(path)
-    old = path.parent / f".{path.name}.old"
-    if not path.exists() and old.exists():
-        os.rename(old, path)
+    if path.exists():
+        return path
+    tmp, old = path.parent / f".{path.name}.tmp", path.parent / f".{path.name}.old"
+    if not (tmp.exists() or old.exists()) or (not owner and lock_holder(path) is not None):
+        return path
+    try:
+        if _complete(tmp):
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        elif old.is_dir():
+            os.rename(old, path)
+    except OSError:
+        pass  # another process recovered it first
     return path
 
 
 def resolve(path: str | Path) -> Path:
-    """The checkpoint folder for a checkpoint folder or a run folder (runs/NAME -> its checkpoint/)."""
+    """The checkpoint folder for a checkpoint folder or a run folder (runs/NAME -> its checkpoint/),
+    recovered if a save was killed between its renames."""
     path = Path(path)
-    if not (path / "meta.json").exists() and (path / "checkpoint").is_dir():
-        return recover(path / "checkpoint")
+    inner = path / "checkpoint"
+    if not (path / "meta.json").exists() and (
+            inner.is_dir() or (path / ".checkpoint.old").is_dir() or (path / ".checkpoint.tmp").is_dir()):
+        return recover(inner)
     return recover(path)
+
+
+def lock_file(path: str | Path) -> Path:
+    """The lock file of checkpoint folder `path`: `.NAME.lock` beside it (in the run folder)."""
+    path = Path(path)
+    return path.parent / f".{path.name}.lock"
+
+
+def _holder_pid(fd: int) -> int | None:
+    try:
+        return int(json.loads(os.pread(fd, 4096, 0).decode())["pid"])
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return None
+
+
+def lock_holder(path: str | Path) -> int | None:
+    """The PID of the live process holding checkpoint `path`'s RunLock (-1 if it is held but the
+    PID unreadable), or None when nobody holds it. A lock whose holder died is free: the kernel
+    drops an flock with its process."""
+    try:
+        fd = os.open(lock_file(path), os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = _holder_pid(fd)
+        return -1 if pid is None else pid
+    finally:
+        os.close(fd)  # also drops the shared lock taken to probe
+    return None
+
+
+class RunLock:
+    """The exclusive lock a trainer holds on its checkpoint folder for the whole run (flock on
+    `.NAME.lock`, which records the holder's PID). The kernel releases it when the holder dies,
+    so a stale lock is simply taken over."""
+
+    def __init__(self, path: str | Path):
+        self.file = lock_file(path)
+        self._fd: int | None = None
+
+    def acquire(self, wait_s: float = 1.0) -> int | None:
+        """Take the lock, retrying for wait_s (a reader may probe it for a moment); raises
+        RunLockedError naming the holder's PID. Returns the PID of a previous holder that died
+        without releasing it (a taken-over stale lock), else None."""
+        fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    continue
+                pid = _holder_pid(fd)
+                os.close(fd)
+                who = f"PID {pid}" if pid is not None else "another process"
+                stop = f"stop it (kill {pid}) or " if pid is not None else ""
+                raise RunLockedError(f"{self.file.parent} is in use by another trainer ({who}); wait "
+                                     f"for it to finish, {stop}choose another --out") from None
+        stale = _holder_pid(fd)  # release() empties the file: a PID left means its holder died
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "since": time.time()}).encode(), 0)
+        self._fd = fd
+        return stale if stale != os.getpid() else None
+
+    def release(self) -> None:
+        """Drop the lock (idempotent)."""
+        if self._fd is None:
+            return
+        try:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def __del__(self) -> None:  # a trainer dropped without run() must not keep its folder locked
+        try:
+            self.release()
+        except OSError:
+            pass
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
@@ -163,10 +305,31 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a CFOHLR checkpoint (meta.json format is "
                               f"{meta.get('format')!r}, expected {FORMAT!r})")
+    if not isinstance(meta.get("format_version", 0), int):
+        raise CheckpointError(f"{path}/meta.json has format_version {meta['format_version']!r}, not an "
+                              "integer; the checkpoint is corrupt, use an earlier one or retrain")
     if int(meta.get("format_version", 0)) > FORMAT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {meta['format_version']}, newer than this "
                               f"cfohlr reads ({FORMAT_VERSION}): upgrade cfohlr")
+    for key, kind in _META_FIELDS.items():
+        value = meta.get(key)
+        if key not in meta:
+            why = "lacks"
+        elif isinstance(value, bool) or not isinstance(value, kind) or (
+                not isinstance(value, str) and value < 0):
+            why = f"has a bad {key} ({value!r}) in place of"
+        else:
+            continue
+        raise CheckpointError(f"{path}/meta.json {why} {key}; the checkpoint is corrupt or was not "
+                              "written by cfohlr: use an earlier one or retrain")
     return meta
+
+
+# The meta.json fields every reader relies on, with their types (numbers are >= 0).
+_META_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "variant": str, "benchmark": str, "seed": int, "iteration": int, "env_steps": int,
+    "wall_time_s": (int, float), "obs_dim": int, "act_dim": int, "instr_dim": int,
+    "n_components": int}
 
 
 def _read_json(file: Path) -> dict[str, Any]:
@@ -186,6 +349,11 @@ def _read_json(file: Path) -> dict[str, Any]:
 _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
     ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
+    # Before the ELBO took VariBAD's convention and the contrastive means their printed form:
+    ("vae", "reconstruction"): "mean",
+    ("vae", "kl_to"): "prior",
+    ("vae", "contrastive_mean"): "pooled",
+    ("vae", "similarity"): "cosine",
 }
 
 # Research levers deleted in the redesign (docs/notebook/README.md says what each did), with the
@@ -261,6 +429,13 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/config.json does not match this cfohlr's Config ({e}); "
                               "it was written by another version") from None
+    from cfohlr.config import config_problems
+    from cfohlr.tasks.instructions import ALL_CLASSES
+
+    problems = config_problems(cfg, ALL_CLASSES)
+    if problems:
+        raise CheckpointError(f"{path}/config.json has a bad value: {problems[0]}; the checkpoint "
+                              "is corrupt or was edited, use an earlier one or retrain")
     if device is not None:
         import dataclasses
 
@@ -272,11 +447,18 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
         sizes = {k: int(meta[k]) for k in ("obs_dim", "act_dim", "instr_dim", "n_components")}
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}/meta.json lacks the model sizes ({e})") from None
+    checksums = meta.get("checksums") if isinstance(meta.get("checksums"), dict) else {}
+    _verify(path, "model.safetensors", checksums)
     try:
         tensors = _upgrade_tensor_names(load_file(path / "model.safetensors", device="cpu"))
     except Exception as e:  # safetensors raises its own error types for truncated headers/data
         raise CheckpointError(f"{path}/model.safetensors is truncated or corrupt ({type(e).__name__}: "
                               f"{e}); use an earlier checkpoint or retrain") from None
+    bad = first_non_finite(tensors)
+    if bad is not None:
+        raise CheckpointError(f"{path}/model.safetensors holds non-finite values (NaN or inf) in {bad}: "
+                              "the run that wrote it diverged; use an earlier checkpoint or retrain "
+                              "(e.g. with smaller learning rates)")
     agent, obs_rms, reward_scaler = build_modules(cfg, **sizes)
     for prefix, module in (("agent.", agent), ("obs_rms.", obs_rms), ("reward_scaler.", reward_scaler)):
         part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
@@ -289,6 +471,7 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     agent.eval()
     optim_state = None
     if with_optim and (path / "optim.pt").exists():
+        _verify(path, "optim.pt", checksums)
         try:
             optim_state = torch.load(path / "optim.pt", map_location=cfg.device, weights_only=True)
         except Exception as e:
@@ -296,6 +479,7 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
                                   "load the weights without optimiser state") from None
     resume_tensors = None
     if with_optim and (path / "vae_buffer.safetensors").exists():
+        _verify(path, "vae_buffer.safetensors", checksums)
         try:
             resume_tensors = load_file(path / "vae_buffer.safetensors", device="cpu")
         except Exception as e:
@@ -304,3 +488,21 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     return Checkpoint(path=path, cfg=cfg, meta=meta, agent=agent, obs_rms=obs_rms,
                       reward_scaler=reward_scaler, optim_state=optim_state,
                       resume_tensors=resume_tensors)
+
+
+def _verify(path: Path, name: str, checksums: dict[str, Any]) -> None:
+    """Raise CheckpointError when meta.json lists a sha256 for `name` that the file does not have
+    (checkpoints from before checksums list none and pass)."""
+    expected = checksums.get(name)
+    if expected is not None and _sha256(path / name) != expected:
+        raise CheckpointError(f"{path}/{name} does not match its sha256 in meta.json: the file was "
+                              "changed or corrupted after it was saved; use an earlier checkpoint "
+                              "or retrain")
+
+
+def first_non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The name of the first floating-point tensor holding NaN or inf, or None."""
+    for name, value in tensors.items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            return name
+    return None

@@ -133,20 +133,45 @@ class VAEConfig:
     lr: float = 3e-3
     """Adam learning rate of encoder and decoders (VariBAD: 1e-3; ours: 3e-3, docs/method.md)."""
     kl_weight: float = 0.1
-    """Weight of the KL terms of the ELBO (SDVT: 0.1)."""
+    """Weight of each ELBO timestep's KL term against its reconstruction, which is summed over
+    the decoded transitions (VariBAD's convention and value: kl_weight 0.1)."""
+    kl_to: Literal["previous", "prior"] = "previous"
+    """What the Gaussian (varibad) posterior's KL is taken against: "previous" = the posterior one
+    transition earlier, N(0, I) before the first (VariBAD's default; the paper's "relative to the
+    previous posterior"); "prior" = N(0, I) at every step. The mixture variants always take
+    KL(q(z | h, y) || p(z | y)) weighted by q(y | h), plus KL(q(y | h) || uniform): SDVT's GMVAE,
+    since a mixture has no closed-form KL to the previous mixture posterior (docs/method.md)."""
+    reconstruction: Literal["sum", "mean"] = "sum"
+    """How each ELBO timestep's reconstruction reduces its decoded transitions: "sum" = summed
+    over them, the state error averaged over its dimensions (VariBAD's convention, eq. 3's sum
+    over transitions); "mean" = averaged over them, the state error summed over its dimensions
+    (our first version, which weighed the KL ~decode_timesteps times heavier)."""
     state_loss_coef: float = 1.0
-    """Weight of the state reconstruction (VariBAD: 1)."""
+    """Weight of the state reconstruction: squared error averaged over the observation's
+    dimensions, summed over the decoded transitions (VariBAD: 1, mean over dimensions)."""
     reward_loss_coef: float = 1.0
-    """Weight of the reward reconstruction (VariBAD: 1)."""
-    lambda_hcr: float = 0.1
-    """Weight of the holistic (category-level) contrastive loss (paper: not given; ours)."""
-    lambda_lcr: float = 0.1
-    """Weight of the local (instance-level) contrastive loss (paper: not given; ours)."""
+    """Weight of the reward reconstruction: squared error summed over the decoded transitions
+    (VariBAD: 1)."""
+    lambda_hcr: float = 5.0
+    """Weight of the holistic (category-level) contrastive loss against the ELBO averaged over
+    ELBO timesteps (paper: not given; ours, docs/method.md)."""
+    lambda_lcr: float = 5.0
+    """Weight of the local (instance-level) contrastive loss (paper: not given; ours, as lambda_hcr)."""
     tau: float = 0.1
     """InfoNCE temperature (ours, the usual SimCLR value)."""
     infonce_form: Literal["paper", "standard"] = "paper"
     """'paper': denominators sum over negatives only, as eq. 7-8 are written; 'standard': the
     positive is in the denominator too (InfoNCE)."""
+    contrastive_mean: Literal["per_category", "pooled"] = "per_category"
+    """How the contrastive terms are averaged: "per_category" = as eq. 7-8 are printed (HCR: mean
+    over each category's queries, then over categories; LCR: mean over each task's (query,
+    positive) pairs, then over the category's tasks, then over categories); "pooled" = one mean
+    over all queries / all pairs (our first version)."""
+    similarity: Literal["cosine", "dot"] = "cosine"
+    """Similarity of the contrastive losses, divided by tau: "cosine" (ours, the SimCLR form) or
+    "dot", the dot product eq. 7-8 print. With the negatives-only denominator the dot form is
+    unbounded below (scaling the latents up lowers it without limit), so cosine is the default
+    (docs/method.md)."""
     buffer_meta_episodes: int = 100
     """How many recent meta-episodes the VAE buffer holds."""
     batch_meta_episodes: int = 20
@@ -301,3 +326,154 @@ def from_dict(d: dict[str, Any]) -> Config:
         return cls(**kwargs)
 
     return build(Config, d)
+
+
+# ---------------------------------------------------------------- validation
+class ConfigError(ValueError):
+    """A config value out of its range or of the wrong type; the message is one line."""
+
+
+# Ranges of the numeric fields: (low, high, low_exclusive). Fields not named here get the
+# generic checks only (the annotated type; floats finite).
+_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
+    "seed": (0, 2**32 - 1, False),  # numpy's seed range
+    "env.benchmark_seed": (0, 2**32 - 1, False),
+    "env.smoke_instances": (1, 50, False),  # Meta-World has 50 goals per class
+    "env.horizon": (1, 500, False),  # Meta-World's max_path_length
+    "env.n_roll": (1, None, False),
+    "env.n_envs": (1, None, False),
+    "env.n_workers": (0, None, False),
+    "env.instances_per_category": (1, None, False),
+    "model.state_embed_dim": (1, None, False),
+    "model.action_embed_dim": (1, None, False),
+    "model.reward_embed_dim": (1, None, False),
+    "model.gru_hidden": (1, None, False),
+    "model.latent_dim": (1, None, False),
+    "model.n_components": (0, None, False),
+    "model.n_experts": (1, None, False),
+    "model.moe_dim": (1, None, False),
+    "model.hyper_hidden": (1, None, False),
+    "ppo.lr": (0, None, True),
+    "ppo.clip": (0, None, True),
+    "ppo.epochs": (1, None, False),
+    "ppo.minibatches": (1, None, False),
+    "ppo.gamma": (0, 1, False),
+    "ppo.gae_lambda": (0, 1, False),
+    "ppo.value_coef": (0, None, False),
+    "ppo.entropy_coef": (0, None, False),
+    "ppo.max_grad_norm": (0, None, True),
+    "vae.lr": (0, None, True),
+    "vae.kl_weight": (0, None, False),
+    "vae.state_loss_coef": (0, None, False),
+    "vae.reward_loss_coef": (0, None, False),
+    "vae.lambda_hcr": (0, None, False),
+    "vae.lambda_lcr": (0, None, False),
+    "vae.tau": (0, None, True),
+    "vae.buffer_meta_episodes": (1, None, False),
+    "vae.batch_meta_episodes": (1, None, False),
+    "vae.updates_per_iter": (1, None, False),
+    "vae.elbo_timesteps": (1, None, False),
+    "vae.decode_timesteps": (1, None, False),
+    "train.total_env_steps": (1, None, False),
+    "train.checkpoint_every": (1, None, False),
+    "train.torch_threads": (1, None, False),
+    "train.update_threads": (0, None, False),
+    "experimental.task_decoder.coef": (0, None, False),
+    "experimental.encoder_freeze.at_env_steps": (0, None, False),
+}
+
+
+def _type_problem(value: Any, hint: Any) -> str | None:
+    """Why `value` does not fit the annotation `hint` (None when it fits or hint is exotic)."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        return None if value in args else f"must be one of {', '.join(map(repr, args))}"
+    if origin in (typing.Union, types.UnionType):
+        fits = [a for a in args if _type_problem(value, a) is None]
+        return None if fits else f"must be {' or '.join(getattr(a, '__name__', str(a)) for a in args)}"
+    if origin is tuple:
+        if not isinstance(value, tuple | list):
+            return "must be a list of sizes"
+        inner = args[0] if args else Any
+        bad = [v for v in value if _type_problem(v, inner) is not None]
+        return f"must be a list of {getattr(inner, '__name__', inner)}" if bad else None
+    if hint is type(None):
+        return None if value is None else "must be null"
+    if hint is bool:
+        return None if isinstance(value, bool) else "must be true or false"
+    if hint is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else "must be an integer"
+    if hint is float:
+        return (None if isinstance(value, int | float) and not isinstance(value, bool)
+                else "must be a number")
+    if hint is str:
+        return None if isinstance(value, str) else "must be a string"
+    return None
+
+
+def _range_problem(value: float, rule: tuple[float | None, float | None, bool]) -> str | None:
+    low, high, low_exclusive = rule
+    if low is not None and (value <= low if low_exclusive else value < low):
+        return f"must be {'>' if low_exclusive else '>='} {low:g}"
+    if high is not None and value > high:
+        return f"must be <= {high:g}" if low is None else f"must be in [{low:g}, {high:g}]"
+    return None
+
+
+def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list[str]:
+    """Every out-of-range or mistyped value of `cfg`, one line each ("env.n_envs = 0: must be
+    >= 1 (--env.n-envs)"); empty when the config is valid. `classes`, when given, are the known
+    Meta-World class names that env.ml1_class must be one of. Builds nothing."""
+    import math
+    import re
+
+    problems: list[str] = []
+
+    def report(key: str, value: Any, why: str) -> None:
+        flag = "--" + key.replace("_", "-")
+        problems.append(f"{key} = {value!r}: {why} ({flag})")
+
+    def walk(obj: Any, prefix: str) -> None:
+        hints = get_type_hints(type(obj))
+        for f in dataclasses.fields(obj):
+            key, value = prefix + f.name, getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, key + ".")
+                continue
+            why = _type_problem(value, hints.get(f.name, Any))
+            if why is None and isinstance(value, float) and not math.isfinite(value):
+                why = "must be finite"
+            if why is None and key in _RANGES and isinstance(value, int | float) \
+                    and not isinstance(value, bool):
+                why = _range_problem(value, _RANGES[key])
+            if why is None and f.name.endswith("_hidden") and isinstance(value, tuple | list):
+                if any(v < 1 for v in value):
+                    why = "every layer size must be >= 1"
+            if why is not None:
+                report(key, value, why)
+
+    walk(cfg, "")
+    if not problems:
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", str(cfg.device)):
+            report("device", cfg.device, "must be cpu, cuda or cuda:N")
+        if not cfg.model.decoder_hidden:
+            report("model.decoder_hidden", cfg.model.decoder_hidden, "needs at least one layer")
+        if (classes is not None and cfg.env.benchmark in ("ml1", "smoke")
+                and cfg.env.ml1_class not in classes):
+            report("env.ml1_class", cfg.env.ml1_class,
+                   "not a Meta-World class (e.g. reach-v3, push-v3; all 50 are in "
+                   "cfohlr/tasks/instructions.toml)")
+    return problems
+
+
+def validate(cfg: Config, classes: tuple[str, ...] | None = None) -> Config:
+    """`cfg` itself when config_problems finds nothing; else raises ConfigError naming the first
+    problem (and how many more)."""
+    problems = config_problems(cfg, classes)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise ConfigError(problems[0] + more)
+    return cfg

@@ -88,6 +88,8 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
         del data["ppo"]["norm_belief"]
         del data["experimental"]
         data["env"] |= {"hide_objects": False, "goal_observable": False}
+        for name in ("reconstruction", "kl_to", "contrastive_mean", "similarity"):
+            del data["vae"][name]
         data["vae"] |= {"norm_obs": False, "task_loss_coef": 2.0}
         data["model"] |= {"policy_belief": "posterior", "reward_decoder_input": "transition"}
         data["ppo"] |= {"info_gain_coef": 0.0, "success_bonus": 0.0, "target_distance_coef": 0.0}
@@ -103,9 +105,14 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
                for k, v in tensors.items()}
     assert renamed.keys() != tensors.keys()
     save_file(renamed, tmp_path / "ck" / "model.safetensors")
+    meta_file = tmp_path / "ck" / "meta.json"  # checkpoints of that time had no checksums
+    meta_file.write_text(json.dumps({k: v for k, v in json.loads(meta_file.read_text()).items()
+                                     if k != "checksums"}))
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
     assert ck.cfg.experimental.task_decoder.coef == 2.0
+    assert (ck.cfg.vae.reconstruction, ck.cfg.vae.kl_to, ck.cfg.vae.contrastive_mean) == (
+        "mean", "prior", "pooled")  # the objective it was trained with
     assert ck.cfg.experimental.encoder_freeze.at_env_steps == 1000
     assert ck.cfg.experimental.oracle.goal_observable is False
     assert torch.equal(ck.agent.task_decoder.goal_mean, old_agent.task_decoder.goal_mean)

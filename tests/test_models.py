@@ -83,7 +83,8 @@ def test_variant_builds_acts_and_trains(variant: str) -> None:
 
     loss, metrics = vae_loss(agent, make_batch(), cfg)
     loss.backward()
-    assert set(metrics) == {"reward_loss", "state_loss", "kl_z", "kl_y", "hcr", "lcr", "total"}
+    assert set(metrics) == {"reward_loss", "reward_mse", "state_loss", "kl_z", "kl_y", "elbo", "hcr",
+                            "lcr", "total"}
     assert all(math.isfinite(x) for x in metrics.values())
     assert metrics["total"] == pytest.approx(float(loss.detach()))
     assert all(p.grad is not None for p in agent.encoder.parameters())
@@ -211,6 +212,59 @@ def test_prior_k1_is_standard_normal_and_mixture_is_learned() -> None:
                                                          pk.logvar[k]))
 
 
+def _kl_by_hand(mq: list[float], lq: list[float], mp: list[float], lp: list[float]) -> float:
+    """KL(N(mq, e^lq) || N(mp, e^lp)) of diagonal Gaussians, one dimension at a time."""
+    return sum(0.5 * (b - a + (math.exp(a) + (m - n) ** 2) / math.exp(b) - 1.0)
+               for m, a, n, b in zip(mq, lq, mp, lp))
+
+
+@pytest.mark.parametrize("kl_to", ["previous", "prior"])
+def test_elbo_matches_a_hand_computation_in_varibads_convention(kl_to: str) -> None:
+    """Every ELBO timestep and every transition decoded: per (t, b) the reward error summed over
+    the transitions, the state error averaged over dimensions and summed over transitions, the
+    KL to the posterior one step earlier (N(0, I) before the first) or to N(0, I); the ELBO the
+    mean over (t, b) of coef-weighted reconstruction + kl_weight x KL."""
+    base = small_cfg("varibad", elbo_timesteps=100, decode_timesteps=100)
+    cfg = dataclasses.replace(base, vae=dataclasses.replace(base.vae, kl_to=kl_to, kl_weight=0.3,
+                                                            state_loss_coef=2.0))
+    torch.manual_seed(0)
+    agent = Agent(cfg, OBS, ACT, INSTR, 1)
+    batch = make_batch(t=3, category=(0, 1), task=(0, 1))
+    drawn = []
+    sample = agent.encoder.sample
+    agent.encoder.sample = lambda post: drawn.append(sample(post)) or drawn[-1]
+    loss, metrics = vae_loss(agent, batch, cfg)
+    (z,) = drawn                                                        # (T + 1, B, L)
+    with torch.no_grad():
+        post = agent.encoder.posterior(agent.encoder.sequence(batch.next_obs, batch.actions,
+                                                              batch.rewards))
+        mean, logvar = post.mean[..., 0, :].tolist(), post.logvar[..., 0, :].tolist()
+        T, B = 3, 2
+        total, rec_r, kls = 0.0, 0.0, 0.0
+        for t in range(T + 1):
+            for b in range(B):
+                r_sum = s_sum = 0.0
+                for d in range(T):
+                    s, a = batch.prev_obs[d, b], batch.actions[d, b]
+                    r_sum += float((agent.reward_decoder(z[t, b], s, a) - batch.rewards[d, b]) ** 2)
+                    s_sum += float(((agent.state_decoder(z[t, b], s, a) - batch.next_obs[d, b]) ** 2
+                                    ).mean())
+                zero = [0.0] * len(mean[t][b])
+                if kl_to == "previous" and t > 0:
+                    kl = _kl_by_hand(mean[t][b], logvar[t][b], mean[t - 1][b], logvar[t - 1][b])
+                else:
+                    kl = _kl_by_hand(mean[t][b], logvar[t][b], zero, zero)
+                total += r_sum + 2.0 * s_sum + 0.3 * kl
+                rec_r += r_sum
+                kls += kl
+        n = (T + 1) * B
+    assert metrics["elbo"] == pytest.approx(total / n, rel=1e-5)
+    assert metrics["reward_loss"] == pytest.approx(rec_r / n, rel=1e-5)
+    assert metrics["reward_mse"] == pytest.approx(rec_r / (n * T), rel=1e-5)
+    assert metrics["kl_z"] == pytest.approx(kls / n, rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(total / n, rel=1e-5)  # varibad: no HLC
+
+
 def test_vae_kl_metrics_match_closed_form() -> None:
     agent = make_agent("gmvae", n_components=3, elbo_timesteps=100)  # every latent step
     batch = make_batch(t=6)
@@ -271,63 +325,97 @@ def _cos(u: list[float], v: list[float]) -> float:
     return dot / (math.sqrt(sum(a * a for a in u)) * math.sqrt(sum(b * b for b in v)))
 
 
-def hcr_loop(reps: torch.Tensor, cat: list[int], tau: float, form: str) -> float:
-    """Eq. 6-7 written out: prototypes = category means over meta-episodes and steps."""
+def _sim(u: list[float], v: list[float], similarity: str) -> float:
+    return _cos(u, v) if similarity == "cosine" else sum(a * b for a, b in zip(u, v))
+
+
+def _mean(xs: list[float]) -> float:
+    return sum(xs) / len(xs)
+
+
+def hcr_loop(reps: torch.Tensor, cat: list[int], tau: float, form: str, mean: str = "per_category",
+             similarity: str = "cosine") -> float:
+    """Eq. 6-7 written out: prototypes = category means over meta-episodes and steps; the terms
+    averaged per category, then over categories (as printed), or pooled."""
     r = reps.tolist()
     b_n, m_n = len(r), len(r[0])
     protos = {}
     for c in sorted(set(cat)):
         rows = [r[b][t] for b in range(b_n) if cat[b] == c for t in range(m_n)]
         protos[c] = [sum(col) / len(rows) for col in zip(*rows)]
-    terms = []
+    terms: dict[int, list[float]] = {}
     for b in range(b_n):
         for t in range(m_n):
-            pos = math.exp(_cos(r[b][t], protos[cat[b]]) / tau)
-            negs = [math.exp(_cos(r[b][t], protos[c]) / tau) for c in protos if c != cat[b]]
+            pos = math.exp(_sim(r[b][t], protos[cat[b]], similarity) / tau)
+            negs = [math.exp(_sim(r[b][t], protos[c], similarity) / tau) for c in protos if c != cat[b]]
             if not negs:
                 continue
             denom = sum(negs) + (pos if form == "standard" else 0.0)
-            terms.append(-math.log(pos / denom))
-    return sum(terms) / len(terms) if terms else 0.0
+            terms.setdefault(cat[b], []).append(-math.log(pos / denom))
+    if not terms:
+        return 0.0
+    if mean == "pooled":
+        return _mean([x for v in terms.values() for x in v])
+    return _mean([_mean(v) for v in terms.values()])
 
 
-def lcr_loop(reps: torch.Tensor, cat: list[int], task: list[int], tau: float, form: str) -> float:
+def lcr_loop(reps: torch.Tensor, cat: list[int], task: list[int], tau: float, form: str,
+             mean: str = "per_category", similarity: str = "cosine") -> float:
     """Eq. 8 written out: positives the same task at another step, negatives the other tasks of
-    the category at any step; one term per (query, positive)."""
+    the category at any step; one term per (query, positive), averaged per task, then per
+    category, then over categories (as printed), or pooled."""
     r = reps.tolist()
     items = [(b, t) for b in range(len(r)) for t in range(len(r[0]))]
-    terms = []
+    terms: dict[int, dict[int, list[float]]] = {}
     for b, t in items:
         q = r[b][t]
-        negs = [math.exp(_cos(q, r[b2][t2]) / tau) for b2, t2 in items
+        negs = [math.exp(_sim(q, r[b2][t2], similarity) / tau) for b2, t2 in items
                 if cat[b2] == cat[b] and task[b2] != task[b]]
         if not negs:
             continue
         for b2, t2 in items:
             if task[b2] == task[b] and (b2, t2) != (b, t):
-                pos = math.exp(_cos(q, r[b2][t2]) / tau)
+                pos = math.exp(_sim(q, r[b2][t2], similarity) / tau)
                 denom = sum(negs) + (pos if form == "standard" else 0.0)
-                terms.append(-math.log(pos / denom))
-    return sum(terms) / len(terms) if terms else 0.0
+                terms.setdefault(cat[b], {}).setdefault(task[b], []).append(-math.log(pos / denom))
+    if not terms:
+        return 0.0
+    if mean == "pooled":
+        return _mean([x for c in terms.values() for v in c.values() for x in v])
+    return _mean([_mean([_mean(v) for v in c.values()]) for c in terms.values()])
 
 
-# category 2 has a single task (no LCR negatives); episodes 1 and 2 are the same task.
+# category 2 has a single task (no LCR negatives); episodes 1 and 2 are the same task; the
+# categories hold different numbers of meta-episodes, so the averagings differ.
 CAT = [0, 0, 0, 1, 1, 2]
 TASK = [0, 1, 1, 2, 3, 4]
+CASES = [(form, mean, sim) for form in ("paper", "standard") for mean in ("per_category", "pooled")
+         for sim in ("cosine", "dot")]
 
 
-@pytest.mark.parametrize("form", ["paper", "standard"])
-def test_hcr_equals_loop(form: str) -> None:
+@pytest.mark.parametrize("form, mean, similarity", CASES)
+def test_hcr_equals_loop(form: str, mean: str, similarity: str) -> None:
     reps = torch.randn(6, 3, 4, generator=torch.Generator().manual_seed(0))
-    got = holistic_contrastive_loss(reps, torch.tensor(CAT), 0.5, form)
-    assert float(got) == pytest.approx(hcr_loop(reps, CAT, 0.5, form), rel=1e-5)
+    got = holistic_contrastive_loss(reps, torch.tensor(CAT), 0.5, form, mean, similarity)
+    assert float(got) == pytest.approx(hcr_loop(reps, CAT, 0.5, form, mean, similarity), rel=1e-5)
 
 
-@pytest.mark.parametrize("form", ["paper", "standard"])
-def test_lcr_equals_loop(form: str) -> None:
+@pytest.mark.parametrize("form, mean, similarity", CASES)
+def test_lcr_equals_loop(form: str, mean: str, similarity: str) -> None:
     reps = torch.randn(6, 3, 4, generator=torch.Generator().manual_seed(1))
-    got = local_contrastive_loss(reps, torch.tensor(CAT), torch.tensor(TASK), 0.5, form)
-    assert float(got) == pytest.approx(lcr_loop(reps, CAT, TASK, 0.5, form), rel=1e-5)
+    got = local_contrastive_loss(reps, torch.tensor(CAT), torch.tensor(TASK), 0.5, form, mean,
+                                 similarity)
+    assert float(got) == pytest.approx(lcr_loop(reps, CAT, TASK, 0.5, form, mean, similarity),
+                                       rel=1e-5)
+
+
+def test_per_category_and_pooled_means_differ_on_unbalanced_batches() -> None:
+    reps = torch.randn(6, 3, 4, generator=torch.Generator().manual_seed(0))
+    cat, task = torch.tensor(CAT), torch.tensor(TASK)
+    assert float(holistic_contrastive_loss(reps, cat, 0.5)) != pytest.approx(
+        float(holistic_contrastive_loss(reps, cat, 0.5, mean="pooled")), rel=1e-4)
+    assert float(local_contrastive_loss(reps, cat, task, 0.5)) != pytest.approx(
+        float(local_contrastive_loss(reps, cat, task, 0.5, mean="pooled")), rel=1e-4)
 
 
 def _shuffled(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
@@ -574,7 +662,8 @@ def test_task_loss_matches_a_hand_computation() -> None:
 
 
 def test_task_decoder_needs_the_goals_and_learns_them() -> None:
-    cfg = small_cfg("varibad", task_decoder_coef=1.0, elbo_timesteps=100)
+    # The reconstruction is summed over the decoded transitions: weigh the goal term to match.
+    cfg = small_cfg("varibad", task_decoder_coef=10.0, elbo_timesteps=100)
     torch.manual_seed(0)
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
     with pytest.raises(ValueError, match="task_goal"):

@@ -16,7 +16,8 @@ from torch import Tensor
 from cfohlr.config import Config
 from cfohlr.models.agent import Agent
 from cfohlr.models.contrastive import holistic_contrastive_loss, local_contrastive_loss
-from cfohlr.models.decoder import categorical_kl_uniform
+from cfohlr.models.decoder import categorical_kl_uniform, gaussian_kl
+from cfohlr.models.task_encoder import Posterior
 
 
 @dataclass
@@ -47,21 +48,28 @@ class VAEBatch:
 
 
 def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[str, float]]:
-    """ELBO (paper eq. 2-3) + lambda_hcr * L_HCR + lambda_lcr * L_LCR (eq. 9) of a batch.
+    """The VAE objective of a batch: ELBO (paper eq. 2-3, in VariBAD's convention) +
+    lambda_hcr * L_HCR + lambda_lcr * L_LCR (eq. 9).
 
-    The GRU runs over the whole meta-episodes; M = min(elbo_timesteps, T + 1) latent steps
-    t in {0..T} are sampled (0 = the prior belief), and from each sampled z_t (drawn from
-    q(z | h_t)) D = min(decode_timesteps, T) transitions of the whole meta-episode, past and
-    future, are decoded. Terms (means over latents, transitions and meta-episodes):
-        reward_loss = (r - r_hat)^2,  state_loss = ||s' - s'_hat||^2 (sum over obs dims),
-        kl_z = sum_k q(y=k|h) KL(q(z|h,k) || p(z|k)),  kl_y = KL(q(y|h) || Uniform(K)),
-        hcr, lcr on posterior means at the sampled steps t >= 1 (the prior belief at t = 0 is
-        the same for every task).
-    loss = reward_loss_coef * reward_loss + state_loss_coef * state_loss
-           + kl_weight * (kl_z + kl_y) [+ lambda_hcr * hcr + lambda_lcr * lcr if cfg.use_hlc]
-           [+ the experimental task decoder's loss, when the agent has one].
-    hcr and lcr are always reported (without gradient when use_hlc is False) so the ablations
-    can be compared on them. Returns (loss, metrics of floats).
+    The GRU runs over the whole meta-episodes; M = min(elbo_timesteps, T + 1) ELBO timesteps
+    t in {0..T} are sampled (0 = the prior belief), and from each z_t ~ q(z | h_t) the same
+    D = min(decode_timesteps, T) transitions of the meta-episode, past and future, are decoded
+    (a fresh draw of D per ELBO timestep). Per ELBO timestep t and meta-episode b:
+        reward_loss = sum_d (r_d - r_hat_d)^2            (summed over the decoded transitions)
+        state_loss  = sum_d mean_dims (s'_d - s'_hat_d)^2
+                      (vae.reconstruction "mean": mean_d instead of sum_d, and sum_dims)
+        kl_z        = Gaussian: KL(q_t || q_{t-1}) with q_{-1} = N(0, I) (vae.kl_to "previous",
+                      VariBAD) or KL(q_t || N(0, I)) ("prior"); mixture:
+                      sum_k q(y=k | h_t) KL(q(z | h_t, k) || p(z | k))
+        kl_y        = KL(q(y | h_t) || uniform) (mixture only)
+    elbo = mean over (t, b) of reward_loss_coef * reward_loss + state_loss_coef * state_loss
+           + kl_weight * (kl_z + kl_y); VariBAD sums over ELBO timesteps instead, which only scales
+           the whole (Adam is invariant to that) but would weigh the contrastive terms down.
+    hcr, lcr on the posterior means at the sampled t >= 1 (t = 0 is the same for every task).
+    loss = elbo [+ lambda_hcr * hcr + lambda_lcr * lcr if cfg.use_hlc] [+ the experimental task
+    decoder's loss]. hcr and lcr are always reported (without gradient when use_hlc is False).
+    Metrics also hold reward_mse, the reward error per decoded transition. Returns (loss,
+    metrics of floats).
     """
     vae_cfg, use_hlc = cfg.vae, cfg.use_hlc
     n_steps = batch.actions.shape[0]
@@ -71,42 +79,42 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     n_lat = min(vae_cfg.elbo_timesteps, n_steps + 1)
     t_idx = torch.randperm(n_steps + 1, device=device)[:n_lat].sort().values
     post = enc.posterior(hs[t_idx])                                              # (M, B, ...)
-
-    kl_z = (post.probs * agent.latent_prior.kl(post.mean, post.logvar)).sum(-1).mean()
-    if agent.n_components > 1:
-        kl_y = categorical_kl_uniform(post.logits).mean()
-    else:
-        kl_y = hs.new_zeros(())
+    kl_z, kl_y = _kl_terms(agent, hs, t_idx, post, vae_cfg.kl_to)               # (M, B) each
 
     z = enc.sample(post)                                                         # (M, B, L)
     n_dec = min(vae_cfg.decode_timesteps, n_steps)
     d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
     r_hat = agent.reward_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
-    reward_loss = (r_hat - batch.rewards[d_idx]).pow(2).mean()
+    r_err = (r_hat - batch.rewards[d_idx]).pow(2).sum(-1)                        # (M, D, B)
+    summed = vae_cfg.reconstruction == "sum"
+    reward_loss = r_err.sum(1) if summed else r_err.mean(1)                      # (M, B)
     if agent.state_decoder is not None:
         s_hat = agent.state_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
-        state_loss = (s_hat - batch.next_obs[d_idx]).pow(2).sum(-1).mean()
+        s_err = (s_hat - batch.next_obs[d_idx]).pow(2)                           # (M, D, B, S)
+        state_loss = s_err.mean(-1).sum(1) if summed else s_err.sum(-1).mean(1)  # (M, B)
     else:
-        state_loss = hs.new_zeros(())
-
-    loss = (vae_cfg.reward_loss_coef * reward_loss + vae_cfg.state_loss_coef * state_loss
-            + vae_cfg.kl_weight * (kl_z + kl_y))
+        state_loss = torch.zeros_like(reward_loss)
+    elbo = (vae_cfg.reward_loss_coef * reward_loss + vae_cfg.state_loss_coef * state_loss
+            + vae_cfg.kl_weight * (kl_z + kl_y)).mean()
 
     keep = t_idx >= 1
     mean, _ = enc.moments(post)
     reps = mean[keep].transpose(0, 1)                                            # (B, M', L)
     with torch.set_grad_enabled(use_hlc and torch.is_grad_enabled()):
         if reps.shape[1] > 0:
-            hcr = holistic_contrastive_loss(reps, batch.category, vae_cfg.tau, vae_cfg.infonce_form)
-            lcr = local_contrastive_loss(reps, batch.category, batch.task_id, vae_cfg.tau,
-                                         vae_cfg.infonce_form)
+            kw = {"form": vae_cfg.infonce_form, "mean": vae_cfg.contrastive_mean,
+                  "similarity": vae_cfg.similarity}
+            hcr = holistic_contrastive_loss(reps, batch.category, vae_cfg.tau, **kw)
+            lcr = local_contrastive_loss(reps, batch.category, batch.task_id, vae_cfg.tau, **kw)
         else:
             hcr = lcr = reps.sum() * 0.0
+    loss = elbo
     if use_hlc:
         loss = loss + vae_cfg.lambda_hcr * hcr + vae_cfg.lambda_lcr * lcr
 
-    metrics = {"reward_loss": reward_loss, "state_loss": state_loss, "kl_z": kl_z,
-               "kl_y": kl_y, "hcr": hcr, "lcr": lcr}
+    metrics = {"reward_loss": reward_loss.mean(), "reward_mse": r_err.mean(),
+               "state_loss": state_loss.mean(), "kl_z": kl_z.mean(), "kl_y": kl_y.mean(),
+               "elbo": elbo, "hcr": hcr, "lcr": lcr}
     if agent.task_decoder is not None:
         if batch.task_goal is None:
             raise ValueError("the agent has a task decoder: the VAE batch needs task_goal (B, 3)")
@@ -115,6 +123,24 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
         metrics |= task_metrics
     metrics["total"] = loss
     return loss, {k: float(v.detach()) for k, v in metrics.items()}
+
+
+def _kl_terms(agent: Agent, hs: Tensor, t_idx: Tensor, post: Posterior, kl_to: str
+              ) -> tuple[Tensor, Tensor]:
+    """(kl_z, kl_y), each (M, B), at the sampled ELBO timesteps t_idx (M,) of hiddens hs
+    (T + 1, B, H) whose posterior is `post`."""
+    if agent.n_components > 1:
+        kl_z = (post.probs * agent.latent_prior.kl(post.mean, post.logvar)).sum(-1)
+        return kl_z, categorical_kl_uniform(post.logits)
+    mean, logvar = post.mean[..., 0, :], post.logvar[..., 0, :]                 # (M, B, L)
+    prior_mean, prior_logvar = torch.zeros_like(mean), torch.zeros_like(logvar)
+    if kl_to == "previous":
+        before = agent.encoder.posterior(hs[(t_idx - 1).clamp_min(0)])
+        first = (t_idx == 0).view(-1, 1, 1)                                      # q_{-1} = N(0, I)
+        prior_mean = torch.where(first, prior_mean, before.mean[..., 0, :])
+        prior_logvar = torch.where(first, prior_logvar, before.logvar[..., 0, :])
+    kl_z = gaussian_kl(mean, logvar, prior_mean, prior_logvar)
+    return kl_z, torch.zeros_like(kl_z)
 
 
 class VAEBuffer:
