@@ -220,17 +220,27 @@ def test_latent_page_collects_views_and_scores(with_checkpoint: Path) -> None:
     no_exception(at)
 
 
-def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> None:
+def scene_of(at: AppTest):
+    """The replay scene of an AppTest's session (found by the port its page names)."""
     from workbench import session
 
+    caption = next(c.value for c in at.caption if "served by viser at" in c.value)
+    port = int(caption.split("served by viser at ")[1].split(" ")[0].rsplit(":", 1)[1])
+    return next(s for s in session.scene_pool().sessions().values() if s.port == port)
+
+
+def frame_slider(at: AppTest):
+    return next(s for s in at.slider if s.label == "Frame")
+
+
+def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> None:
     at = app("replay")
     button(at, "Record").click().run()
     no_exception(at)
-    scene = session.replay_scene()
+    scene = scene_of(at)
     assert scene.n_frames == 2 * (40 + 1)
     assert scene.server.get_host() == "127.0.0.1"
-    frames = at.slider(key="replay-frame")
-    frames.set_value(45).run()
+    frame_slider(at).set_value(45).run()
     assert scene.frame == 45 and metric(at, "Rollout") == "2"
     assert metric(at, "Frame") == "45"
     button(at, "Play").click().run()
@@ -245,6 +255,65 @@ def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> Non
     again = app("replay")
     no_exception(again)
     assert any(b.label == "Record again" for b in again.button)
+
+
+def test_the_seek_slider_follows_playback(with_checkpoint: Path) -> None:
+    at = app("replay")
+    if any(b.label == "Record" for b in at.button):
+        button(at, "Record").click().run()
+    scene = scene_of(at)
+    at.slider(key="replay-speed").set_value(0.5).run()
+    button(at, "Play").click().run()
+    _wait(lambda: scene.frame >= 5, 30, "playback")
+    at.run()
+    assert scene.playing, "a rerun while playing took the slider's old value for a seek"
+    assert frame_slider(at).value >= 5
+    button(at, "Pause").click().run()
+    at.run()  # the page redraws once when playback stops elsewhere than the chart's cursor
+    cursor = [s for s in charts(at)[-1]["layout"]["shapes"]
+              if s.get("line", {}).get("color") == "crimson"]
+    assert frame_slider(at).value == scene.frame == cursor[0]["x0"]
+
+
+def test_each_browser_session_has_its_own_scene_and_speed(with_checkpoint: Path) -> None:
+    a = app("replay")
+    if any(b.label == "Record" for b in a.button):
+        button(a, "Record").click().run()
+    b = app("replay")  # another session: the recording is on disk
+    no_exception(b)
+    scene_a, scene_b = scene_of(a), scene_of(b)
+    assert scene_a is not scene_b and scene_a.port != scene_b.port
+    a.slider(key="replay-speed").set_value(3.0).run()
+    frame_slider(b).set_value(30).run()
+    assert scene_a.speed == 3.0 and scene_b.speed == 1.0
+    assert scene_b.frame == 30 and scene_a.frame != 30
+
+
+def test_replay_keeps_its_layout_when_the_request_changes(with_checkpoint: Path,
+                                                          several: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a recording is shown, another instance, fewer steps or another checkpoint has no
+    recording yet: the page keeps its player in place (a page that stopped before it blanked
+    in the browser) and the 3-D scene is emptied."""
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, f"{with_checkpoint.parent}{os.pathsep}{several}")
+    at = app("replay")
+    at.sidebar.selectbox[0].select(str(with_checkpoint.resolve())).run()
+    if any(b.label == "Record" for b in at.button):
+        button(at, "Record").click().run()
+    scene = scene_of(at)
+    assert scene.n_frames > 0
+    at.number_input(key="instance").set_value(1).run()
+    no_exception(at)
+    assert any("player appears" in c.value for c in at.caption)
+    assert scene.n_frames == 0
+    at.number_input(key="instance").set_value(0).run()
+    next(n for n in at.number_input if n.label == "Steps per rollout").set_value(20).run()
+    no_exception(at)
+    assert any("player appears" in c.value for c in at.caption)
+    at.sidebar.selectbox[0].select(str((several / "smoke-b-s0").resolve())).run()
+    no_exception(at)
+    assert any("player appears" in c.value for c in at.caption)
+    assert "smoke-b-s0" in " ".join(c.value for c in at.caption)  # follows the sidebar
 
 
 # ------------------------------------------------------------------------------ evaluation
@@ -320,7 +389,7 @@ def test_training_page_starts_and_stops_a_smoke_run(tmp_path: Path,
         assert metric(at, "Status") == "running"
         assert any(d["data"] for d in charts(at))  # live curves
         button(at, "Stop (saves a checkpoint)").click().run()
-        assert job.wait(120) == 0, job.log_tail()
+        assert job.wait(120) in (0, training.STOPPED_BY_SIGTERM), job.log_tail()
     finally:
         if job.running:
             job.process.kill()
@@ -442,3 +511,55 @@ def test_streamlit_listens_on_loopback_only_by_default(without_checkpoint: None)
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+# ------------------------------------------------------------------------------ picker
+
+
+@pytest.fixture(scope="session")
+def several(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A shipped root with three checkpoints (made in an order that is not their names') and one
+    under experiments/."""
+    shipped = tmp_path_factory.mktemp("several") / "checkpoints"
+    for name in ("smoke-b-s0", "smoke-a-s0", "smoke-c-s1"):
+        make_checkpoint(shipped / name)
+    make_checkpoint(shipped / "experiments" / "smoke-a-s0")
+    return shipped
+
+
+def test_picker_keeps_every_pick(several: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(several))
+    at = app()
+    shown = []
+    for name in ("smoke-c-s1", "smoke-a-s0", "smoke-b-s0", "experiments/smoke-a-s0",
+                 "smoke-c-s1"):
+        at.sidebar.selectbox[0].select(str((several / name).resolve())).run()
+        no_exception(at)
+        shown.append(Path(at.sidebar.selectbox[0].value).relative_to(several.resolve()).as_posix())
+        assert Path(next(c.value for c in at.sidebar.caption if "`" in c.value).strip("`")) \
+            == (several / name).resolve()
+    assert shown == ["smoke-c-s1", "smoke-a-s0", "smoke-b-s0", "experiments/smoke-a-s0",
+                     "smoke-c-s1"]
+
+
+def test_picker_shows_full_names_grouped_and_sorted(several: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(several))
+    at = app()
+    assert at.sidebar.selectbox[0].options == [
+        "smoke · smoke-a-s0", "smoke · smoke-b-s0", "smoke · smoke-c-s1",
+        "experiments · smoke-a-s0", "a folder typed in ..."]
+
+
+def test_the_url_names_the_checkpoint_and_reopens_it(several: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(several))
+    at = app()
+    at.sidebar.selectbox[0].select(str((several / "smoke-c-s1").resolve())).run()
+    assert at.query_params["checkpoint"] in ("checkpoints/smoke-c-s1", ["checkpoints/smoke-c-s1"])
+    # A shared link (a new session with that URL) opens the same checkpoint.
+    again = AppTest.from_file(APP, default_timeout=180)
+    again.query_params["checkpoint"] = "checkpoints/experiments/smoke-a-s0"
+    again.run()
+    no_exception(again)
+    assert again.sidebar.selectbox[0].value == str((several / "experiments/smoke-a-s0").resolve())

@@ -190,7 +190,29 @@ def counterfactual(folder: Path, task: str, instruction: str, goals: int,
 # ------------------------------------------------------------------------------ replay
 
 
-@st.cache_data(max_entries=8, show_spinner=False)
+@st.cache_resource(max_entries=8, show_spinner=False)
+def _recording(file: str, mtime: float) -> Recording | None:
+    from cfohlr.analysis.replay import load_recording
+
+    try:
+        return load_recording(file)
+    except (ValueError, OSError, KeyError):  # torn or from an older format: record again
+        Path(file).unlink(missing_ok=True)
+        return None
+
+
+def recording(file: Path) -> Recording | None:
+    """The recording cached in `file` (loaded once per file and write), None when there is none.
+    Shared, not copied: do not change it."""
+    try:
+        mtime = file.stat().st_mtime
+    except OSError:
+        return None
+    return _recording(str(file), mtime)
+
+
+# Shared, not copied (with_cursor copies): st.cache_data would unpickle a copy at every rerun.
+@st.cache_resource(max_entries=8, show_spinner=False)
 def episode_figure(file: str, mtime: float) -> go.Figure:
     """Reward, success and z_t along a recording (rollout boundaries dashed)."""
     from cfohlr.analysis.replay import load_recording

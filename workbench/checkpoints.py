@@ -5,7 +5,8 @@ shipped `checkpoints/` and the trained `runs/` of the repository. New runs go to
 else `runs/` of the repository. The picker opens on the shipped checkpoint (under a root named
 `checkpoints`) with the best test rollout-2 success in its eval.json, else on the newest. An
 oracle checkpoint (trained and evaluated with the goal in the observation) is never the default:
-its success does not measure task inference, so it is not comparable with the others.
+its success does not measure task inference, so it is not comparable with the others; nor is a
+research-lever run under `checkpoints/experiments/` (listed as its own group).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from cfohlr import checkpoint as ckpt_io
 
 ROOTS_ENV = "CFOHLR_CHECKPOINT_ROOTS"
 RUNS_ENV = "CFOHLR_RUNS_DIR"
+EXPERIMENTS = "experiments"
+"""A shipped root's subfolder of research-lever runs: listed as their own group."""
 _PACKAGE_PARENT = Path(__file__).resolve().parent.parent
 # A source checkout (editable install) keeps checkpoints/ and runs/ beside the package; an
 # installed copy has neither, so the current directory stands in for the repository.
@@ -114,9 +117,11 @@ def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
 def default_checkpoint(found: list[Path], roots: tuple[Path, ...] | None = None) -> Path | None:
     """The checkpoint the picker opens on: among `found` those under a shipped root, the one with
     the highest test rollout-2 success in its eval.json; None (keep the newest-first default)
-    when none has one or the best is tied. Oracle checkpoints (is_oracle) are left out."""
+    when none has one or the best is tied. Oracle checkpoints (is_oracle) and those under
+    checkpoints/experiments/ are left out."""
     shipped = [r.resolve() for r in shipped_roots(roots) if r.is_dir()]
     candidates = [p for p in found if any(p.resolve().is_relative_to(r) for r in shipped)
+                  and not any(p.resolve().is_relative_to(r / EXPERIMENTS) for r in shipped)
                   and not is_oracle(p)]
     return best_by_score({p: r2_test_success(p) for p in candidates})
 
@@ -139,10 +144,6 @@ def label(path: Path, roots: tuple[Path, ...] | None = None) -> str:
         parts = rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
         return f"{root.name}/{'/'.join(parts)}" if parts else root.name
     return str(path)
-
-
-EXPERIMENTS = "experiments"
-"""A shipped root's subfolder of research-lever runs: listed as their own group."""
 
 
 @dataclass(frozen=True)

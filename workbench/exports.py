@@ -36,6 +36,23 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "figure"
 
 
+def checkpoint_name(folder: Path | None) -> str:
+    """The checkpoint's short name for file names: ml10-cfohlr-s0, or NAME of runs/NAME."""
+    if folder is None:
+        return ""
+    from workbench.checkpoints import label
+
+    name = Path(label(Path(folder)))
+    return name.parent.name if name.name == "checkpoint" else name.name
+
+
+def stem(folder: Path | None, *view: object) -> str:
+    """A file name (no extension) after the checkpoint and the view:
+    stem(ml10 folder, "latents", "holistic", "tsne") -> "ml10-cfohlr-s0_latents_holistic_tsne"."""
+    parts = [checkpoint_name(folder), *(str(v) for v in view)]
+    return "_".join(_slug(p) for p in parts if p and _slug(p) != "figure") or "figure"
+
+
 def export_buttons(fig: go.Figure, name: str, key: str | None = None) -> None:
     """A row of download buttons for the figure (PNG/SVG/PDF where a Chromium exists, HTML
     always). The file is made from `fig` when clicked: do not change the figure afterwards."""

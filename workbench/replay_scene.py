@@ -1,10 +1,11 @@
 """The 3-D replay: a viser scene of the Sawyer arm and objects, played from a recording.
 
-One `ReplayScene` (one viser server) per Streamlit process; every browser tab shows the same
-scene. It draws each visual geom of the recording's MuJoCo model once (meshes from the model,
-primitives built here in the geom's frame) and per frame only moves the geoms that move. The
-playback controls (play/pause, timeline, speed) live both in the viser panel and on the Streamlit
-page; both drive the same state here, so they stay in sync.
+One `ReplayScene` (one viser server, on its own port) per browser session, handed out by a
+`ScenePool`: each session has its own recording, frame and speed. It draws each visual geom of
+the recording's MuJoCo model once (meshes from the model, primitives built here in the geom's
+frame) and per frame only moves the geoms that move. The playback controls (play/pause,
+timeline, speed) live both in the viser panel (minimised, so it does not cover the scene) and on
+the Streamlit page; both drive the same state here, so they stay in sync.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 import threading
 import time
 import weakref
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -90,6 +92,12 @@ class ReplayScene:
         self.host = host
         self.port = int(self.server.get_port())
         self.server.scene.set_up_direction("+z")
+        # The page has the same controls: keep viser's panel narrow and minimised (a bar the
+        # user can expand), not a third of the view.
+        self.server.gui.configure_theme(control_width="small", show_logo=False,
+                                        show_share_button=False)
+        self.server.gui.main_panel.minimize()
+        self.last_used = time.monotonic()
         self._lock = threading.RLock()
         self.recording: Recording | None = None
         self.key: str | None = None
@@ -98,6 +106,8 @@ class ReplayScene:
         self.speed = 1.0
         self._handles: list[tuple[int, Any]] = []
         self._site_handles: list[tuple[int, Any]] = []
+        self._nodes: list[Any] = []
+        """Every scene node of the shown recording (removed before the next is drawn)."""
         self._pos: np.ndarray | None = None
         self._quat: np.ndarray | None = None
         self._gui: dict[str, Any] = {}
@@ -123,11 +133,15 @@ class ReplayScene:
         """Browsers connected to the scene."""
         return len(self.server.get_clients())
 
-    def load(self, rec: Recording, key: str) -> None:
-        """Show `rec` (a no-op when the recording with this key is already shown)."""
+    @property
+    def closed(self) -> bool:
+        return self._stop.is_set()
+
+    def load(self, rec: Recording, key: str) -> bool:
+        """Show `rec`; False (and nothing done) when the recording with this key is shown."""
         with self._lock:
             if key == self.key:
-                return
+                return False
             self.playing = False
             self._clear()
             self.recording, self.key = rec, key
@@ -135,6 +149,17 @@ class ReplayScene:
             self._build_gui(rec)
             self.frame = 0
             self._apply(0)
+            return True
+
+    def unload(self) -> None:
+        """Show nothing (the placeholder): the page's request has no recording yet."""
+        with self._lock:
+            if self.key is None:
+                return
+            self.playing = False
+            self._clear()
+            self.recording, self.key, self.frame = None, None, 0
+            self._placeholder()
 
     def seek(self, frame: int) -> None:
         with self._lock:
@@ -187,9 +212,9 @@ class ReplayScene:
             "**CFOHLR replay**: record an episode on the Replay page of the workbench.")
 
     def _clear(self) -> None:
-        for _, h in self._handles + self._site_handles:
+        for h in self._nodes:
             h.remove()
-        self._handles, self._site_handles = [], []
+        self._nodes, self._handles, self._site_handles = [], [], []
         for h in self._gui.values():
             h.remove()
         self._gui = {}
@@ -202,8 +227,8 @@ class ReplayScene:
         moving = np.ptp(rec.geom_xpos, axis=0).max(-1) > 1e-6
         moving |= np.ptp(rec.geom_xmat, axis=0).max(-1) > 1e-6
         self._moving = moving
-        scene.add_grid("/floor_grid", width=2.0, height=2.0, cell_size=0.1, plane="xy",
-                       position=(0.0, 0.5, 0.0005))
+        self._nodes.append(scene.add_grid("/floor_grid", width=2.0, height=2.0, cell_size=0.1,
+                                          plane="xy", position=(0.0, 0.5, 0.0005)))
         for i, gtype in enumerate(g["geom_type"].tolist()):
             rgba = g["geom_rgba"][i]
             if g["geom_group"][i] > _VISUAL_GROUPS or rgba[3] <= 0.01:
@@ -223,6 +248,7 @@ class ReplayScene:
                 opacity=None if rgba[3] >= 0.99 else float(rgba[3]),
                 position=tuple(self._pos[0, i].tolist()), wxyz=tuple(self._quat[0, i].tolist()),
                 side="double" if gtype == _MJ_PLANE else "front")
+            self._nodes.append(handle)
             if moving[i]:
                 self._handles.append((i, handle))
         names = rec.meta.get("site_names", [])
@@ -234,6 +260,7 @@ class ReplayScene:
             colour = tuple(int(c) for c in np.clip(rgba[:3] * 255, 0, 255))
             handle = scene.add_icosphere(f"/sites/{name or s}", radius=max(radius, 0.005),
                                          color=colour, position=tuple(rec.site_xpos[0, s].tolist()))
+            self._nodes.append(handle)
             self._site_handles.append((s, handle))
         hand = [i for i, b in enumerate(rec.meta.get("body_names", [])) if b == "hand"]
         target = rec.geom_xpos[:, hand[0]].mean(0) if hand else np.array([0.0, 0.6, 0.1])
@@ -320,6 +347,48 @@ class ReplayScene:
                     self.playing = False
                 self.frame = nxt
                 self._apply(nxt)
+
+
+class ScenePool:
+    """One ReplayScene per browser session (viser serves several clients, but they would all
+    see one scene and one playback state). The first scene listens on `port` (viser moves to
+    the next free one when taken), later ones on the next free ports; 0: any free port. At most
+    `limit` scenes stay open: a new session closes the one used least recently."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, limit: int = 8
+                 ) -> None:
+        self.host, self.port, self.limit = host, int(port), int(limit)
+        self._scenes: OrderedDict[str, ReplayScene] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, session_id: str) -> ReplayScene:
+        """The session's scene, started on first use."""
+        with self._lock:
+            scene = self._scenes.get(session_id)
+            if scene is None or scene.closed:
+                while len(self._scenes) >= self.limit:
+                    _, old = self._scenes.popitem(last=False)
+                    old.close()
+                scene = ReplayScene(self.host, self.port)
+                self._scenes[session_id] = scene
+            self._scenes.move_to_end(session_id)
+            scene.last_used = time.monotonic()
+            return scene
+
+    def release(self, session_id: str) -> None:
+        """Close the session's scene (its browser session has ended)."""
+        with self._lock:
+            scene = self._scenes.pop(session_id, None)
+        if scene is not None:
+            scene.close()
+
+    def sessions(self) -> dict[str, ReplayScene]:
+        with self._lock:
+            return dict(self._scenes)
+
+    def close(self) -> None:
+        for sid in list(self.sessions()):
+            self.release(sid)
 
 
 def close_all() -> None:

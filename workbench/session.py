@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+import uuid
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,12 +17,16 @@ from cfohlr import checkpoint as ckpt_io
 from workbench import checkpoints
 from workbench.navigation import page
 from workbench.progress import Progress
-from workbench.replay_scene import ReplayScene, bind_address
+from workbench.replay_scene import ReplayScene, ScenePool, bind_address
 from workbench.training import TrainingJob
 
 SELECTED_KEY = "cfohlr_selected_checkpoint"
+PICKER_KEY = "cfohlr_picker"
 TYPED_KEY = "cfohlr_typed_checkpoint"
 OTHER = "__other__"
+_SCENE_TOKEN = "cfohlr_replay_scene_token"
+CHECKPOINT_PARAM = "checkpoint"
+"""The URL's query parameter naming the checkpoint (?checkpoint=checkpoints/ml10-cfohlr-s0)."""
 
 
 _BENCHMARK_LOCK = threading.Lock()
@@ -59,25 +65,27 @@ def card(path: str | Path) -> checkpoints.Card:
 
 
 def sidebar() -> Path | None:
-    """Draw the picker and the card in the sidebar; stores and returns the selected folder."""
+    """Draw the picker and the card in the sidebar; stores and returns the selected folder.
+
+    The picker is a keyed widget: its value lives in st.session_state[PICKER_KEY], seeded once
+    (from the URL's ?checkpoint=, else the best shipped checkpoint) and never passed back as an
+    `index`. An unkeyed selectbox given index=<the stored selection> changed its identity
+    whenever the selection changed, so the pick after each successful one went to a widget that
+    no longer existed and snapped back: every second pick was lost.
+    """
     found = checkpoints.find_checkpoints()
-    options = [str(p) for p in found] + [OTHER]
-    current = st.session_state.get(SELECTED_KEY)
-    typed = st.session_state.get(TYPED_KEY, "")
-    if current is not None and str(current) in options:
-        index = options.index(str(current))
-    elif typed:
-        index = len(options) - 1
-    else:
-        best = checkpoints.default_checkpoint(found)  # the best shipped one, if any
-        index = options.index(str(best)) if best is not None and str(best) in options else 0
+    listed = checkpoints.entries(found)
+    titles = {str(e.path): e.title for e in listed}
+    options = [str(e.path) for e in listed] + [OTHER]
+    state = st.session_state
+    if state.get(PICKER_KEY) not in options:
+        state[PICKER_KEY] = _initial_choice(listed, options)
     with st.sidebar:
         st.subheader("Checkpoint")
-        # No widget key: when a new run appears the options change, the widget restarts at
-        # `index`, which is the stored selection, so the choice survives.
         choice = st.selectbox(
-            "Checkpoint", options, index=index, label_visibility="collapsed",
-            format_func=lambda o: "a folder typed in ..." if o == OTHER else checkpoints.label(Path(o)))
+            "Checkpoint", options, key=PICKER_KEY, label_visibility="collapsed",
+            format_func=lambda o: "a folder typed in ..." if o == OTHER else titles.get(o, o),
+            help="Grouped by benchmark (experiments: research-lever runs), sorted by name")
         if choice == OTHER:
             typed = st.text_input("Checkpoint or run folder", key=TYPED_KEY,
                                   placeholder="runs/ml10-cfohlr-s0 or /abs/path/checkpoint")
@@ -87,10 +95,64 @@ def sidebar() -> Path | None:
             path = _checked(typed) if typed else None
         else:
             path = _checked(choice)
-        st.session_state[SELECTED_KEY] = path
+        state[SELECTED_KEY] = path
         if path is not None:
             _draw_card(card(path))
+    to_url(CHECKPOINT_PARAM, None if path is None else url_name(path))
     return path
+
+
+def url_name(path: Path) -> str:
+    """How the URL names a checkpoint: its picker label (checkpoints/NAME, runs/NAME), or the
+    folder for one typed in."""
+    name = checkpoints.label(path)
+    return str(path) if name == str(path) else name
+
+
+def _initial_choice(listed: list[checkpoints.Entry], options: list[str]) -> str:
+    """The picker's first value: the URL's checkpoint, else the previous selection (a folder
+    typed in), else the best shipped checkpoint, else the first listed."""
+    wanted = st.query_params.get(CHECKPOINT_PARAM)
+    if wanted:
+        for e in listed:
+            if url_name(e.path) == wanted or str(e.path) == wanted:
+                return str(e.path)
+        st.session_state[TYPED_KEY] = wanted
+        return OTHER
+    previous = st.session_state.get(SELECTED_KEY)
+    if previous is not None and str(previous) in options:
+        return str(previous)
+    if st.session_state.get(TYPED_KEY):
+        return OTHER
+    best = checkpoints.default_checkpoint([e.path for e in listed])
+    if best is not None and str(best) in options:
+        return str(best)
+    newest = checkpoints.find_checkpoints()
+    return str(newest[0]) if newest else OTHER
+
+
+def to_url(param: str, value: str | None) -> None:
+    """Keep st.query_params[param] equal to value (removed for None); written only on change."""
+    if value is None:
+        if param in st.query_params:
+            del st.query_params[param]
+    elif st.query_params.get(param) != value:
+        st.query_params[param] = value
+
+
+def keep_valid(key: str, options: list) -> None:
+    """Drop a keyed widget's stored value that is not among its options now (another
+    checkpoint, split or task class), so the widget starts at its first option instead."""
+    if key in st.session_state and st.session_state[key] not in options:
+        del st.session_state[key]
+
+
+def keep_in_range(key: str, lo: int, hi: int) -> None:
+    """Clamp a keyed number widget's stored value into [lo, hi] (its bounds changed)."""
+    if key in st.session_state:
+        value = st.session_state[key]
+        if value is not None and not lo <= value <= hi:
+            st.session_state[key] = min(max(int(value), lo), hi)
 
 
 def _checked(text: str) -> Path | None:
@@ -171,11 +233,34 @@ def progress_box(label: str, lazy: bool = False) -> Iterator[Progress]:
                                state="complete", expanded=False)
 
 
-@st.cache_resource(show_spinner="Starting the 3-D viewer ...")
-def replay_scene() -> ReplayScene:
-    """The process's one viser server (bound to $CFOHLR_VISER_HOST, default 127.0.0.1)."""
+@st.cache_resource
+def scene_pool() -> ScenePool:
+    """The process's replay scenes, one per browser session (bound to $CFOHLR_VISER_HOST,
+    default 127.0.0.1; the first on $CFOHLR_VISER_PORT)."""
     host, port = bind_address()
-    return ReplayScene(host, port)
+    return ScenePool(host, port)
+
+
+class _SessionToken:
+    """Kept in a session's state, it names the session's scene. When Streamlit drops the
+    session, the token goes with it and its finaliser closes the scene."""
+
+    def __init__(self) -> None:
+        self.id = uuid.uuid4().hex
+
+
+def replay_scene() -> ReplayScene:
+    """This browser session's 3-D scene (its own viser server, recording, frame and speed)."""
+    pool = scene_pool()
+    token = st.session_state.get(_SCENE_TOKEN)
+    if not isinstance(token, _SessionToken):
+        token = _SessionToken()
+        weakref.finalize(token, pool.release, token.id)
+        st.session_state[_SCENE_TOKEN] = token
+    if token.id in pool.sessions():
+        return pool.get(token.id)
+    with st.spinner("Starting the 3-D viewer ..."):
+        return pool.get(token.id)
 
 
 @st.cache_resource

@@ -1,7 +1,8 @@
 """Training runs started from the workbench: `python -m cfohlr train` as a child process.
 
 The child writes runs/NAME/ (progress.csv, checkpoint/, tb/) and its output to runs/NAME/train.log.
-Stopping sends SIGTERM: the trainer finishes its iteration, saves and exits 0. A SIGTERM that
+Stopping sends SIGTERM: the trainer finishes its iteration, saves and exits 143 (128 + SIGTERM;
+0 in older versions). A SIGTERM that
 arrives before the trainer has installed its handler (while it still imports) ends it at once,
 with nothing saved.
 """
@@ -22,6 +23,8 @@ from typing import Any
 from workbench.checkpoints import REPO, runs_dir
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+STOPPED_BY_SIGTERM = 128 + signal.SIGTERM
+"""`cfohlr train`'s exit status after SIGTERM once it has saved (older versions exit 0)."""
 
 
 def command(preset: str, variant: str, seed: int, total_env_steps: int | None, out: Path,
@@ -86,6 +89,8 @@ class TrainingJob:
             return "stopping" if self.stop_requested else "running"
         if rc == 0:
             return "stopped (saved)" if self.stop_requested else "finished"
+        if rc == STOPPED_BY_SIGTERM and self.stop_requested:
+            return "stopped (saved)"
         if rc == -signal.SIGTERM and self.stop_requested:
             return "stopped before its first iteration (nothing saved)"
         return f"failed (exit code {rc})"
