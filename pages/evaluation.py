@@ -8,7 +8,7 @@ from cfohlr.analysis import figures
 from cfohlr.evaluate import EvaluationError
 from cfohlr.rollout import TaskSelectionError
 from workbench import cached, checkpoints, evaluation, session
-from workbench.exports import chart
+from workbench.exports import chart, checkpoint_name, stem, table
 
 st.title("Evaluation")
 selected = session.require_checkpoint()
@@ -67,19 +67,30 @@ summaries, errors = evaluation.summaries(reports)
 for err in errors:
     st.error(err)
 splits = list(dict.fromkeys(s for summary in summaries for s in summary["splits"]))
+# Export names start with the checkpoints compared (ml10-cfohlr-s0+ml10-varibad-s0_success_...).
+who = ("+".join(checkpoint_name(p) for p in chosen) if len(chosen) <= 3
+       else f"{len(chosen)}-checkpoints")
 c1, c2 = st.columns(2)
 split_shown = c1.radio("Split shown", splits, horizontal=True)
 metric = c2.radio("Bars", list(evaluation.METRICS), index=2, horizontal=True)
 for bench in dict.fromkeys(s["benchmark"] for s in summaries):
     group = [s for s in summaries if s["benchmark"] == bench and split_shown in s["splits"]]
+    absent = [s["variant"] for s in summaries if s["benchmark"] == bench
+              and split_shown not in s["splits"]]
+    if absent:  # said, not dropped silently
+        st.info(f"{bench}: {', '.join(absent)} not evaluated on the {split_shown} split (run an "
+                "evaluation above with that split).")
     if not group:
         continue
     st.subheader(f"{bench}: success rate (%) per task")
-    st.dataframe(evaluation.comparison_rows(group, split_shown), hide_index=True)
+    table(evaluation.comparison_rows(group, split_shown),
+          stem(None, who, "success", bench, split_shown), key=f"eval-rows-{bench}",
+          dataframe=True, index=False)
     chart(evaluation.comparison_figure(group, split_shown, metric),
-          f"success_{bench}_{split_shown}_{metric.replace(' ', '')}", key=f"eval-cmp-{bench}")
+          stem(None, who, "success", bench, split_shown, metric.replace(" ", "")),
+          key=f"eval-cmp-{bench}")
     with st.expander("Rollout 1 / 2 / max per variant"):
         for s in group:
             chart(figures.eval_figure(s, split_shown),
-                  f"success_{bench}_{s['variant']}_{split_shown}",
+                  stem(None, who, "success", bench, s["variant"], split_shown),
                   key=f"eval-{bench}-{s['variant']}")

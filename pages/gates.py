@@ -5,23 +5,24 @@ import streamlit as st
 
 from cfohlr.analysis import figures, gates
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, session
-from workbench.exports import chart
+from workbench import cached, checkpoints, session
+from workbench.exports import chart, stem, table
 
 st.title("Expert gates")
 folder = session.require_checkpoint()
 try:
-    table = cached.benchmark_gates(folder)
+    gate_table = cached.benchmark_gates(folder)
 except gates.GateUnavailableError as e:
     st.info(f"{e}. Pick a cfohlr or no_hlc checkpoint in the sidebar to see gates.")
     st.stop()
 
-chart(cached.gate_heatmap(folder), "gates_heatmap", key="gates-heatmap")
+chart(cached.gate_heatmap(folder), stem(folder, "gates", "heatmap"), key="gates-heatmap")
 
 st.header("Edit an instruction")
 c1, c2 = st.columns([1, 2])
-category = c1.selectbox("Task class", table.labels)
-original = table.texts[table.labels.index(category)]
+session.keep_valid("task", gate_table.labels)
+category = c1.selectbox("Task class", gate_table.labels, key="task", bind="query-params")
+original = gate_table.texts[gate_table.labels.index(category)]
 edited = c2.text_input("Instruction (press Enter to update)", value=original,
                        key=f"gates-edit-{category}")
 try:
@@ -33,7 +34,7 @@ c1.metric("Total variation from the original", f"{diff.total_variation:.3f}",
           help="0.5 * sum |alpha_edit - alpha_original|: 0 = same gate, 1 = disjoint experts")
 for note in diff.notes:
     st.caption(note)
-chart(cached.gate_difference_figure(folder, original, edited), f"gates_edit_{category}",
+chart(cached.gate_difference_figure(folder, original, edited), stem(folder, "gates", "edit", category),
       key="gates-edit")
 
 st.header("Compare two texts")
@@ -41,7 +42,7 @@ a_col, b_col = st.columns(2)
 text_a = a_col.text_input("Text A", value=original, key="gates-compare-a")
 text_b = b_col.text_input("Text B", value="open the drawer", key="gates-compare-b")
 try:
-    chart(cached.gate_difference_figure(folder, text_a, text_b), "gates_compare",
+    chart(cached.gate_difference_figure(folder, text_a, text_b), stem(folder, "gates", "compare"),
           key="gates-compare")
 except gates.InstructionError as e:
     st.warning(str(e))
@@ -54,15 +55,20 @@ splits = [s for s in ("test", "train") if category in classes[s]]
 c1, c2, c3 = st.columns(3, vertical_alignment="bottom")
 split = c1.radio("Split", splits, horizontal=True, key="gates-cf-split")
 goals = c2.number_input("Goals of the class", 1, 50, 1, key="gates-cf-goals")
+# Keyed by the checkpoint (and its save) and the class: a result never shows beside another
+# checkpoint's or class's gates.
+CF_KEY = f"gates-cf-{folder}-{checkpoints.stamp(folder)}-{category}"
 if c3.button("Run counterfactual", type="primary"):
     try:
         with session.progress_box(f"Running {category} with the edited instruction") as progress:
-            st.session_state["gates-cf"] = cached.counterfactual(
+            st.session_state[CF_KEY] = cached.counterfactual(
                 folder, f"{split}:{category}", edited, int(goals), progress)
     except (TaskSelectionError, gates.InstructionError) as e:
         st.error(str(e))
-cf = st.session_state.get("gates-cf")
+cf = st.session_state.get(CF_KEY)
 if cf is not None:
     st.caption(f"{', '.join(cf.task_ids)} with: _{cf.instruction}_")
-    st.table(cached.counterfactual_rows(cf))
-    chart(figures.counterfactual_figure(cf), "gates_counterfactual", key="gates-cf-chart")
+    table(cached.counterfactual_rows(cf), stem(folder, "gates", "counterfactual", category),
+          key="gates-cf")
+    chart(figures.counterfactual_figure(cf), stem(folder, "gates", "counterfactual", category),
+          key="gates-cf-chart")

@@ -4,7 +4,7 @@ import streamlit as st
 
 from cfohlr.rollout import TaskSelectionError
 from workbench import cached, session
-from workbench.exports import chart
+from workbench.exports import chart, stem, table
 
 st.title("Latent space")
 folder = session.require_checkpoint()
@@ -53,10 +53,11 @@ m2.metric("Silhouette by instance (mean)", cached.fmt_score(scores["instance_mea
 m3.metric("Points", f"{scores['n_points']:,}", help=f"{len(latent.task_ids)} meta-episodes")
 
 st.subheader("Holistic view: all categories")
-chart(cached.holistic_figure(latent, method, stride), f"latents_holistic_{method}",
+chart(cached.holistic_figure(latent, method, stride), stem(folder, "latents", "holistic", method),
       key="latents-holistic")
 st.subheader(f"Local view: {category} by instance")
 chart(cached.local_figure(latent, category, method, stride),
-      f"latents_local_{category}_{method}", key="latents-local")
+      stem(folder, "latents", "local", category, method), key="latents-local")
 with st.expander("Separation by instance, per category"):
-    st.table({c: cached.fmt_score(v) for c, v in scores["instance"].items()})
+    table({c: cached.fmt_score(v) for c, v in scores["instance"].items()},
+          stem(folder, "latents", "silhouette", "instance"), key="latents-scores")

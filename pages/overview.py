@@ -3,7 +3,7 @@
 import streamlit as st
 
 from workbench import cached, session
-from workbench.exports import chart
+from workbench.exports import chart, stem, table
 from workbench.navigation import PAGES, page
 
 st.title("CFOHLR workbench")
@@ -33,7 +33,7 @@ with left:
         st.info("This checkpoint has no progress.csv rows (it was not trained by `cfohlr train`, "
                 "or its first iteration is still running).")
     else:
-        chart(fig, f"learning_curves_{card.variant}", key="overview-curves")
+        chart(fig, stem(folder, "learning_curves"), key="overview-curves")
 with right:
     st.subheader("Evaluation")
     if card.evaluation is None:
@@ -41,10 +41,11 @@ with right:
                 f"`cfohlr evaluate {folder}`.")
         st.page_link(page("evaluation"), label="Evaluate it")
     else:
-        st.table({split: {f"success r{k + 1}": f"{100 * v:.1f}%" for k, v in
-                          enumerate(score["success"])} | {"success max":
-                                                           f"{100 * score['success_max']:.1f}%"}
-                  | {f"return r{k + 1}": f"{v:.0f}" for k, v in enumerate(score["return"])}
-                  for split, score in card.evaluation.items()})
+        rows = {split: {f"success r{k + 1}": f"{100 * v:.1f}%"
+                        for k, v in enumerate(score["success"])}
+                | {"success max": f"{100 * score['success_max']:.1f}%"}
+                | {f"return r{k + 1}": f"{v:.0f}" for k, v in enumerate(score["return"])}
+                for split, score in card.evaluation.items()}
+        table(rows, stem(folder, "evaluation"), key="overview-eval")
     for note in card.notes:
         st.warning(note)

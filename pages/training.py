@@ -6,12 +6,16 @@ import streamlit as st
 
 from cfohlr.config import PRESETS, VARIANTS
 from workbench import cached, checkpoints, session, training
-from workbench.exports import chart
+from workbench.exports import chart, stem
+
+RUN_KEY = "training-run"
 
 st.title("Training")
 runs = checkpoints.runs_dir()
 st.caption(f"Runs are written to `{runs}` (set `{checkpoints.RUNS_ENV}` to change it); a finished "
-           "or stopped run appears in the checkpoint picker.")
+           "or stopped run appears in the checkpoint picker. Every run also writes TensorBoard "
+           f"events to `RUN/tb/`: `{training.tensorboard_command(runs)}` shows them all "
+           f"({training.tensorboard_note()}).")
 jobs = session.training_jobs()
 
 with st.form("train"):
@@ -32,7 +36,9 @@ with st.form("train"):
             try:
                 jobs[run_name] = training.start(preset, variant, int(seed), total, run_name, runs,
                                                 resume)
-                st.session_state["training-shown"] = run_name
+                # The run just started is the one shown (its Stop button enabled); the run
+                # selector below is not drawn yet in this run, so its value may be set here.
+                st.session_state[RUN_KEY] = run_name
             except ValueError as e:
                 st.error(str(e))
 
@@ -45,7 +51,7 @@ if on_disk:
                    if rows else "no progress rows yet")
         fig = cached.learning_curves(other)
         if fig is not None:
-            chart(fig, f"learning_curves_{other.name}", key="training-other-curves")
+            chart(fig, stem(other, "learning_curves"), key="training-other-curves")
 
 if not jobs:
     st.info("No run started from this workbench yet. Start one above (the smoke preset "
@@ -53,9 +59,8 @@ if not jobs:
     st.stop()
 
 names = list(jobs)[::-1]
-shown = st.session_state.get("training-shown")
-st.selectbox("Run", names, index=names.index(shown) if shown in names else 0,
-             key="training-run")
+session.keep_valid(RUN_KEY, names)
+st.selectbox("Run", names, key=RUN_KEY, help="Runs started from this workbench, newest first")
 
 
 def _stop(name: str) -> None:
@@ -64,16 +69,19 @@ def _stop(name: str) -> None:
 
 @st.fragment(run_every=1.0)
 def live() -> None:
-    job = jobs[st.session_state["training-run"]]
+    job = jobs[st.session_state[RUN_KEY]]
     row = job.last_row()
     status = job.status()
-    c1, c2, c3, c4 = st.columns(4)
+    c1, c2, c3, c4, c5 = st.columns(5)
     c1.metric("Status", status)
     done = int(float(row["env_steps"])) if row else 0
     c2.metric("Env steps", f"{done:,} / {job.total_env_steps:,}")
     c3.metric("Success r1 / max", "-" if row is None else
               f"{float(row['success_r1']):.2f} / {float(row['success_max']):.2f}")
     c4.metric("Steps / s", "-" if row is None else f"{float(row['steps_per_s']):.0f}")
+    eta = job.eta_s() if job.running else None
+    c5.metric("ETA", "-" if eta is None else training.fmt_duration(eta),
+              help="Time left at the last iteration's speed (steps / s)")
     if job.running:
         text = f"{time.time() - job.started_at:.0f} s since start"
     else:
@@ -83,7 +91,7 @@ def live() -> None:
               disabled=not job.running, key="training-stop", icon=":material/stop:")
     fig = cached.learning_curves(job.out)
     if fig is not None:
-        chart(fig, f"learning_curves_{job.name}", key="training-curves")
+        chart(fig, stem(job.out, "learning_curves"), key="training-curves")
     with st.expander("Log"):
         st.code(job.log_tail() or "(empty)", language=None)
     # A run that just ended: rerun the whole app once so the picker lists its checkpoint.

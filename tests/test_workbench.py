@@ -563,3 +563,80 @@ def test_the_url_names_the_checkpoint_and_reopens_it(several: Path,
     again.run()
     no_exception(again)
     assert again.sidebar.selectbox[0].value == str((several / "experiments/smoke-a-s0").resolve())
+
+
+# ------------------------------------------------------------------------------ stale results
+
+
+def test_a_counterfactual_stays_with_its_checkpoint(several: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(several))
+    at = app("gates")
+    at.sidebar.selectbox[0].select(str((several / "smoke-a-s0").resolve())).run()
+    at.text_input[0].input("open the door").run()
+    button(at, "Run counterfactual").click().run()
+    no_exception(at)
+    assert any("with: _open the door_" in c.value for c in at.caption)
+    at.sidebar.selectbox[0].select(str((several / "smoke-b-s0").resolve())).run()
+    no_exception(at)
+    assert not any("with: _" in c.value for c in at.caption)  # not smoke-a-s0's result
+    at.sidebar.selectbox[0].select(str((several / "smoke-a-s0").resolve())).run()
+    assert any("with: _open the door_" in c.value for c in at.caption)  # its own comes back
+
+
+def _fake_start(preset, variant, seed, total, name, runs, resume=False):
+    out = runs / name
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "progress.csv").write_text(
+        "iteration,env_steps,success_r1,success_r2,success_max,return_r1,return_r2,steps_per_s,"
+        "wall_time_s\n1,1000,0.0,0.0,0.0,1.0,1.0,100.0,10.0\n")
+    process = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    return training.TrainingJob(name, out, ["fake"], process, int(total))
+
+
+def test_the_run_started_last_is_shown_with_stop_and_eta(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    from workbench import session
+
+    runs = tmp_path / "runs"
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(runs))
+    monkeypatch.setenv(checkpoints.RUNS_ENV, str(runs))
+    monkeypatch.setattr(training, "start", _fake_start)
+    at = app("training")
+    assert "tensorboard --logdir" in " ".join(c.value for c in at.caption)
+    try:
+        for name in ("first-run", "second-run"):
+            next(n for n in at.number_input if n.label.startswith("Env steps")).set_value(61_000)
+            next(t for t in at.text_input if t.label == "Run name").input(name)
+            next(b for b in at.button if b.label == "Start training").click().run()
+            no_exception(at)
+            assert at.selectbox(key="training-run").value == name
+            assert not button(at, "Stop (saves a checkpoint)").disabled
+            assert metric(at, "ETA") == "10 min 00 s"  # 60,000 steps left at 100 steps/s
+    finally:
+        for job in session.training_jobs().values():
+            if job.cmd == ["fake"] and job.running:
+                job.process.kill()
+
+
+# ------------------------------------------------------------------------------ exports
+
+
+def test_exports_are_named_after_the_checkpoint_and_the_view(with_checkpoint: Path) -> None:
+    assert exports.stem(with_checkpoint, "latents", "holistic", "tsne") \
+        == "smoke-cfohlr-s0_latents_holistic_tsne"
+    assert exports.stem(with_checkpoint.parent / "run" / "checkpoint", "episode",
+                        "test:reach-v3/0") == "run_episode_test_reach-v3_0"
+    rows = {"own": {"success r1": "50%", "return_r2": "1.0"}}
+    assert exports.table_bytes(rows, "csv").decode().splitlines() == [
+        ",own", "success r1,50%", "return_r2,1.0"]
+    tex = exports.table_bytes(rows, "tex").decode()
+    assert "\\begin{tabular}" in tex and "50\\%" in tex and "return\\_r2" in tex
+
+
+def test_tables_have_csv_and_latex_buttons(with_checkpoint: Path) -> None:
+    at = app("gates")
+    at.text_input[0].input("open the door").run()
+    button(at, "Run counterfactual").click().run()
+    labels = [b.label for b in at.get("download_button")]
+    assert "CSV" in labels and "LaTeX" in labels

@@ -1,7 +1,9 @@
-"""Export buttons under every figure: PNG, SVG, PDF (kaleido + a local Chromium) and HTML.
+"""Export buttons under every figure (PNG, SVG, PDF with kaleido + a local Chromium, and HTML)
+and every table (CSV and LaTeX), named after the checkpoint and the view
+(`ml10-cfohlr-s0_latents_holistic_tsne.png`, see `stem`).
 
 The files are made only when a button is clicked (st.download_button with a callable), so a
-page pays nothing for its buttons; cfohlr.analysis.export.export_figures does the writing.
+page pays nothing for its buttons; cfohlr.analysis.export.export_figures writes the figures.
 """
 
 from __future__ import annotations
@@ -9,14 +11,16 @@ from __future__ import annotations
 import re
 import tempfile
 from pathlib import Path
+from typing import Any
 
+import pandas as pd
 import plotly.graph_objects as go
 import streamlit as st
 
 from cfohlr.analysis import export
 
 MIME = {"png": "image/png", "svg": "image/svg+xml", "pdf": "application/pdf",
-        "html": "text/html"}
+        "html": "text/html", "csv": "text/csv", "tex": "application/x-tex"}
 
 
 def figure_bytes(fig: go.Figure, fmt: str) -> bytes:
@@ -72,3 +76,41 @@ def chart(fig: go.Figure, name: str, key: str | None = None, **kwargs) -> None:
     """st.plotly_chart followed by its export buttons."""
     st.plotly_chart(fig, key=f"chart-{key or _slug(name)}", **kwargs)
     export_buttons(fig, name, key)
+
+
+def as_frame(rows: Any) -> pd.DataFrame:
+    """A table as st.table takes it (a DataFrame, a list of row dicts, a dict of columns, or a
+    flat {row: value} dict) as a DataFrame."""
+    if isinstance(rows, pd.DataFrame):
+        return rows
+    if isinstance(rows, dict) and rows and not any(isinstance(v, dict) for v in rows.values()):
+        return pd.Series(rows, name="value").to_frame()
+    return pd.DataFrame(rows)
+
+
+def table_bytes(rows: Any, fmt: str, index: bool = True) -> bytes:
+    """The table as CSV or as a LaTeX tabular (booktabs rules; special characters escaped)."""
+    frame = as_frame(rows)
+    if fmt == "csv":
+        return frame.to_csv(index=index).encode()
+    if fmt == "tex":
+        return frame.to_latex(index=index, escape=True).encode()
+    raise ValueError(f"table format {fmt!r}: csv or tex")
+
+
+def table(rows: Any, name: str, key: str | None = None, *, dataframe: bool = False,
+          index: bool = True) -> None:
+    """st.table (or st.dataframe) followed by CSV and LaTeX download buttons."""
+    frame = as_frame(rows)
+    if dataframe:
+        st.dataframe(frame, hide_index=not index)
+    else:
+        st.table(frame)
+    base = _slug(name)
+    key = key or base
+    cols = st.columns(2, gap="small", width=180)
+    for col, (fmt, text) in zip(cols, (("csv", "CSV"), ("tex", "LaTeX"))):
+        col.download_button(text, data=lambda fmt=fmt: table_bytes(frame, fmt, index),
+                            file_name=f"{base}.{fmt}", mime=MIME[fmt],
+                            key=f"export-table-{key}-{fmt}", on_click="ignore", type="tertiary",
+                            icon=":material/download:")

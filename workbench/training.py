@@ -99,6 +99,18 @@ class TrainingJob:
         rows = read_rows(self.out)
         return rows[-1] if rows else None
 
+    def eta_s(self) -> float | None:
+        """Seconds left to total_env_steps at the last iteration's speed (None before the first
+        row, or without a speed or a target)."""
+        row = self.last_row()
+        try:
+            done, speed = float(row["env_steps"]), float(row["steps_per_s"])  # type: ignore[index]
+        except (TypeError, KeyError, ValueError):
+            return None
+        if self.total_env_steps <= 0 or speed <= 0:
+            return None
+        return max(0.0, (self.total_env_steps - done) / speed)
+
     def log_tail(self, lines: int = 15) -> str:
         try:
             text = self.log.read_text(errors="replace")
@@ -134,6 +146,35 @@ def start(preset: str, variant: str, seed: int, total_env_steps: int | None, nam
         process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
     return TrainingJob(name, out, cmd, process, int(total_env_steps or 0))
+
+
+def fmt_duration(seconds: float) -> str:
+    """12 s, 4 min 05 s, 3 h 20 min."""
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+def tensorboard_command(runs: Path | None = None) -> str:
+    """The command that shows every run's TensorBoard events (RUN/tb/), from the repository."""
+    root = runs or runs_dir()
+    try:
+        shown = root.resolve().relative_to(REPO.resolve())
+    except ValueError:
+        shown = root
+    return f"tensorboard --logdir {shown} --host 127.0.0.1"
+
+
+def tensorboard_note() -> str:
+    """Whether tensorboard is installed here."""
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        return "after `pip install tensorboard`; then http://127.0.0.1:6006"
+    return "then http://127.0.0.1:6006"
 
 
 def list_runs(runs: Path | None = None) -> list[Path]:
