@@ -18,6 +18,10 @@ eval.json (schema "cfohlr-eval", version 1) is written into the checkpoint folde
     episodes:   {split: {"task_id": [...], "seed": [...], "success": [[r1..]...], "return": [...]}}
     timing:     wall_time_s, env_steps, steps_per_s
     notes:      [str]  (clamped goal counts, repeated deterministic seeds, ...)
+    instructions (optional): {"shuffled" | "constant": {"description": str, "splits": {...}}}:
+                the same episodes with other instructions for the expert gate (issue: does the
+                instruction matter?); "splits" as above, for the own instructions
+Success values are fractions in [0, 1]; returns are raw Meta-World rewards summed over H steps.
 Success values are fractions in [0, 1]; returns are raw Meta-World rewards summed over H steps.
 """
 
@@ -44,6 +48,14 @@ SCHEMA_VERSION = 1
 SUMMARY_SCHEMA = "cfohlr-eval-summary"
 EVAL_FILE = "eval.json"
 SPLIT_CHOICES = ("train", "test", "both")
+INSTRUCTION_ABLATIONS = ("shuffled", "constant")
+"""Other instructions for the gate: "shuffled" gives each class the next class's instruction (in
+benchmark order, so no class keeps its own), "constant" gives every class CONSTANT_INSTRUCTION."""
+CONSTANT_INSTRUCTION = "Complete the task."
+INSTRUCTION_DESCRIPTIONS = {
+    "shuffled": "each class's gate read the next class's instruction (benchmark order)",
+    "constant": f"every class's gate read {CONSTANT_INSTRUCTION!r}",
+}
 
 
 class EvaluationError(ValueError):
@@ -145,15 +157,34 @@ def plan_evaluation(ck: ckpt_io.Checkpoint, *, split: str = "test", goals: int =
                           horizon or ck.cfg.env.horizon, ck.cfg.env.n_roll, notes)
 
 
+def instruction_texts(benchmark: Benchmark, mode: str = "own") -> dict[str, str]:
+    """{category: the instruction its gate reads} for "own", "shuffled" or "constant"
+    (INSTRUCTION_ABLATIONS). Raises EvaluationError for "shuffled" on one class."""
+    own = benchmark.instructions
+    if mode == "own":
+        return own
+    if mode == "constant":
+        return {c: CONSTANT_INSTRUCTION for c in own}
+    if mode != "shuffled":
+        raise EvaluationError(f"unknown instructions {mode!r}; choose own, "
+                              f"{', '.join(INSTRUCTION_ABLATIONS)}")
+    names = list(own)
+    if len(set(own.values())) < 2:
+        raise EvaluationError(f"{benchmark.name} has one instruction, so there is nothing to "
+                              "shuffle; use --instructions constant")
+    return {c: own[names[(i + 1) % len(names)]] for i, c in enumerate(names)}
+
+
 def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int | None = None,
-                   n_workers: int | None = None,
-                   progress: bool | Callable[[int], Any] = True) -> EvaluationRun:
+                   n_workers: int | None = None, progress: bool | Callable[[int], Any] = True,
+                   instructions: str = "own") -> EvaluationRun:
     """Run the plan's meta-episodes (one per task and seed, through cfohlr.rollout) and score
     them per class and split. progress: a tqdm bar (True), none (False), or a callable
-    receiving the env steps of every step."""
+    receiving the env steps of every step. instructions: what the gate reads
+    (instruction_texts)."""
     from cfohlr.language import embed_instructions
 
-    instr, _ = embed_instructions(ck.cfg, plan.benchmark.instructions)
+    instr, _ = embed_instructions(ck.cfg, instruction_texts(plan.benchmark, instructions))
     instr = instr if ck.cfg.use_language else None
     obs_rms = ck.obs_rms if ck.cfg.ppo.norm_obs else None
     bar = None
@@ -232,18 +263,36 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
                         n_envs: int | None = None, n_workers: int | None = None,
                         benchmark: str | None = None, device: str = "cpu",
                         progress: bool | Callable[[int], Any] = True, write: bool = True,
-                        command: str | None = None) -> dict[str, Any]:
+                        command: str | None = None,
+                        instructions: Sequence[str] = ()) -> dict[str, Any]:
     """Evaluate one checkpoint; returns the eval.json dict (written into the checkpoint folder
     when write). goals: instances per class (the first `goals`; clamped to what a class has,
     with a note); seeds: evaluation seeds (policy noise when not deterministic). progress:
-    a tqdm bar (True), none (False), or a callable receiving the env steps of every step."""
+    a tqdm bar (True), none (False), or a callable receiving the env steps of every step.
+    instructions: INSTRUCTION_ABLATIONS to run too, on the same tasks, beside the own
+    instructions (eval.json's "instructions")."""
     ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
                                                                                  device=device)
+    ablations = list(dict.fromkeys(instructions))
+    if ablations and not ck.cfg.use_language:
+        raise EvaluationError(f"the {ck.cfg.variant} variant does not read the instruction (no "
+                              "expert gate), so --instructions changes nothing; use a cfohlr or "
+                              "no_hlc checkpoint")
     plan = plan_evaluation(ck, split=split, goals=goals, seeds=seeds, deterministic=deterministic,
                            classes=classes, horizon=horizon, benchmark=benchmark)
+    for mode in ablations:
+        instruction_texts(plan.benchmark, mode)  # a one-line error before anything runs
     run = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress)
-    report = validate_eval(assemble_report(ck, plan, run, n_envs=n_envs, n_workers=n_workers,
-                                           command=command))
+    report = assemble_report(ck, plan, run, n_envs=n_envs, n_workers=n_workers, command=command)
+    if ablations:
+        report["instructions"] = {}
+        for mode in ablations:
+            other = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress,
+                                   instructions=mode)
+            report["instructions"][mode] = {"description": INSTRUCTION_DESCRIPTIONS[mode],
+                                            "splits": other.splits}
+            report["timing"]["env_steps"] += int(other.env_steps)
+    report = validate_eval(report)
     if write:
         write_eval(ck.path / EVAL_FILE, report)
     return report
@@ -294,7 +343,8 @@ def validate_eval(report: dict[str, Any]) -> dict[str, Any]:
         if key not in report:
             raise EvaluationError(f"eval file lacks {key!r}; re-run cfohlr evaluate")
     n_roll = report["settings"]["n_roll"]
-    for s, block in report["splits"].items():
+    blocks = [report["splits"], *(a["splits"] for a in report.get("instructions", {}).values())]
+    for s, block in ((s, b) for splits in blocks for s, b in splits.items()):
         for c, score in {**block["classes"], "(mean)": block["mean"]}.items():
             for key in ("success", "return"):
                 if len(score[key]) != n_roll:
@@ -383,6 +433,26 @@ def aggregate(reports: Sequence[dict[str, Any]], confidence: float = 0.95,
             "settings": {k: first["settings"][k] for k in
                          ("splits", "goals", "seeds", "deterministic", "policy", "horizon", "n_roll")},
             "splits": splits}
+
+
+def instruction_lines(reports: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per (checkpoint, split, instructions) of the reports that ran instruction
+    ablations: mean success over classes per rollout, own instructions first."""
+    lines = []
+    for report in reports:
+        ablations = report.get("instructions")
+        if not ablations:
+            continue
+        name = Path(report["checkpoint"]["path"]).name
+        for split, block in report["splits"].items():
+            rows = [("own", block), *((m, a["splits"][split]) for m, a in ablations.items()
+                                      if split in a["splits"])]
+            for mode, b in rows:
+                mean = b["mean"]
+                succ = " / ".join(f"{100 * v:.1f}" for v in mean["success"])
+                lines.append(f"{name} {split} instructions {mode:<8}: success r1..r"
+                             f"{len(mean['success'])} {succ} %, max {100 * mean['success_max']:.1f} %")
+    return lines
 
 
 def group_reports(reports: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[dict]]:

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import evaluate as evaluate_mod
 from cfohlr.cli.evaluate import main
 from cfohlr.config import preset
 from cfohlr.evaluate import (
@@ -245,3 +246,54 @@ def test_progress_callback_counts_the_env_steps(ckpt):
     r = evaluate_checkpoint(ckpt, split="test", goals=3, horizon=4, progress=seen.append,
                             write=False)
     assert sum(seen) == 3 * 2 * 4 == r["timing"]["env_steps"]
+
+
+# ---------------------------------------------------------------- instruction ablations
+
+
+def _three_class_benchmark():
+    from cfohlr.tasks import Benchmark, TaskSpec
+
+    tasks = tuple(TaskSpec(c, i, 0, "train", f"do {c}", None) for i, c in enumerate("abc"))
+    return Benchmark("fake", ("a", "b", "c"), (), tasks, ())
+
+
+def test_shuffled_instructions_give_every_class_another_classs_text():
+    from cfohlr.evaluate import CONSTANT_INSTRUCTION, instruction_texts
+
+    bench = _three_class_benchmark()
+    own = instruction_texts(bench)
+    shuffled = instruction_texts(bench, "shuffled")
+    assert own == {"a": "do a", "b": "do b", "c": "do c"}
+    assert sorted(shuffled.values()) == sorted(own.values())  # a permutation of the texts
+    assert all(shuffled[c] != own[c] for c in own)              # nobody keeps its own
+    assert set(instruction_texts(bench, "constant").values()) == {CONSTANT_INSTRUCTION}
+
+
+def test_instruction_ablations_are_reported_beside_the_own(tmp_path):
+    """--instructions constant on a gated checkpoint: eval.json keeps the own instructions'
+    splits and adds the constant one's; one class cannot be shuffled; an ungated variant is
+    refused."""
+    from cfohlr.language import shared_encoder
+
+    cfg = dataclasses.replace(preset("smoke"), variant="cfohlr")
+    torch.manual_seed(0)
+    sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": shared_encoder().dim, "n_components": 1}
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
+    meta = {**sizes, "variant": "cfohlr", "benchmark": "smoke", "seed": 0, "iteration": 1,
+            "env_steps": 960, "wall_time_s": 1.0}
+    path = ckpt_io.save(tmp_path / "gated", cfg, meta, agent, obs_rms, scaler)
+    report = evaluate_checkpoint(path, split="test", goals=2, horizon=5, progress=False,
+                                 write=True, instructions=["constant"])
+    again = read_eval(path)
+    assert set(again["instructions"]) == {"constant"}
+    block = again["instructions"]["constant"]["splits"]["test"]
+    assert block["classes"].keys() == report["splits"]["test"]["classes"].keys()
+    assert "constant" in " ".join(evaluate_mod.instruction_lines([report]))
+    with pytest.raises(EvaluationError, match="nothing to shuffle"):
+        evaluate_checkpoint(path, goals=1, horizon=5, progress=False, write=False,
+                            instructions=["shuffled"])
+    ungated = make_checkpoint(tmp_path / "ungated")
+    with pytest.raises(EvaluationError, match="does not read the instruction"):
+        evaluate_checkpoint(ungated, goals=1, horizon=5, progress=False, write=False,
+                            instructions=["constant"])

@@ -11,12 +11,14 @@ from pathlib import Path
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.evaluate import (
     EVAL_FILE,
+    INSTRUCTION_ABLATIONS,
     SPLIT_CHOICES,
     EvaluationError,
     aggregate,
     evaluate_checkpoint,
     format_table,
     group_reports,
+    instruction_lines,
 )
 from cfohlr.rollout import TaskSelectionError
 
@@ -43,6 +45,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--benchmark", default=None,
                         help="refuse checkpoints not trained on this benchmark")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--instructions", nargs="+", default=[], choices=INSTRUCTION_ABLATIONS,
+                        help="also evaluate with other instructions for the expert gate: "
+                             "shuffled (each class reads another class's) and/or constant (one "
+                             "text for all); reported beside the own instructions")
     parser.add_argument("--iqm", action="store_true",
                         help="also report the IQM with 95%% bootstrap intervals")
     parser.add_argument("--summary", default=None, help="also write the across-run summary JSON")
@@ -63,7 +69,7 @@ def main(argv: list[str]) -> int:
                 deterministic=not args.stochastic, classes=args.classes, horizon=args.horizon,
                 n_envs=args.n_envs, n_workers=args.n_workers, benchmark=args.benchmark,
                 device=args.device, progress=not args.quiet, write=not args.no_write,
-                command=command)
+                command=command, instructions=args.instructions)
             for note in report["notes"]:
                 print(f"note: {note}", file=sys.stderr)
             if not args.no_write:
@@ -77,6 +83,8 @@ def main(argv: list[str]) -> int:
             if args.iqm:
                 print(format_table(summary, iqm=True))
             print()
+        for line in instruction_lines(reports):
+            print(line)
     except (EvaluationError, ckpt_io.CheckpointError, TaskSelectionError) as e:
         print(f"cfohlr evaluate: {e}", file=sys.stderr)
         return 1
