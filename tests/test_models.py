@@ -692,3 +692,21 @@ def test_vae_buffer_keeps_the_goals_through_sampling_and_resume_state() -> None:
     plain.add(batch.prev_obs, batch.actions, batch.rewards[..., 0], batch.next_obs,
               batch.rollout_done, batch.category, batch.task_id)
     assert plain.sample(4).task_goal is None
+
+
+def test_gate_scale_lever_multiplies_the_logits() -> None:
+    """experimental.gate_scale: alpha = softmax(s W e); s = 1 is eq. 4 and the default."""
+    from cfohlr.experimental import gate_scale
+
+    plain = make_agent("cfohlr", seed=3)
+    base = small_cfg("cfohlr")
+    cfg = dataclasses.replace(base, experimental=dataclasses.replace(
+        base.experimental, gate_scale=gate_scale.Settings(10.0)))
+    torch.manual_seed(3)
+    scaled = Agent(cfg, OBS, ACT, INSTR, 3)
+    instr = F.normalize(torch.randn(5, INSTR), dim=-1)
+    w = plain.gate.proj.weight
+    assert torch.equal(w, scaled.gate.proj.weight)  # the same weights for a seed
+    torch.testing.assert_close(plain.gate_weights(instr), torch.softmax(instr @ w.T, -1))
+    torch.testing.assert_close(scaled.gate_weights(instr), torch.softmax(10.0 * instr @ w.T, -1))
+    assert gate_scale.label(gate_scale.Settings()) is None

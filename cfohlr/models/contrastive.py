@@ -18,8 +18,9 @@ Two forms of the InfoNCE ratio (`form`):
 - "standard": the positive is in the denominator too (InfoNCE, SimCLR):
       l = -log( exp(s_pos) / (exp(s_pos) + sum_neg exp(s_neg)) )
 With cosine similarities both are bounded: "paper" >= log(n_neg) - 2 / tau (it can be negative),
-"standard" >= 0; with dot products "paper" is unbounded below. A query with no negative (or no positive) contributes nothing; when nothing
-contributes the loss is 0, still attached to the graph of `reps`.
+"standard" >= 0; with dot products "paper" is unbounded below. A query with no negative (or no
+positive) contributes nothing; when nothing contributes the loss is 0, still attached to the
+graph of `reps`.
 """
 
 from __future__ import annotations

@@ -70,16 +70,21 @@ class SkillExperts(nn.Module):
 
 
 class InstructionGate(nn.Module):
-    """alpha = softmax(W z_instr) (eq. 4): W is a bias-free Linear over the sentence embedding,
-    so the gate is a function of the instruction alone."""
+    """alpha = softmax(s W z_instr) (eq. 4, s = 1): W is a bias-free Linear over the sentence
+    embedding, so the gate is a function of the instruction alone. logit_scale s is the
+    experimental gate temperature (cfohlr.experimental.gate_scale)."""
 
-    def __init__(self, instr_dim: int, n_experts: int) -> None:
+    def __init__(self, instr_dim: int, n_experts: int, logit_scale: float = 1.0) -> None:
         super().__init__()
         self.proj = nn.Linear(instr_dim, n_experts, bias=False)
+        self.logit_scale = logit_scale
 
     def forward(self, instr: Tensor) -> Tensor:
         """instr (N, D) -> alpha (N, K), rows sum to 1."""
-        return torch.softmax(F.linear(instr, self.proj.weight), dim=-1)
+        logits = F.linear(instr, self.proj.weight)
+        if self.logit_scale != 1.0:
+            logits = logits * self.logit_scale
+        return torch.softmax(logits, dim=-1)
 
 
 def mixture_of_experts(alpha: Tensor, outputs: Tensor) -> Tensor:
