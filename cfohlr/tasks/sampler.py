@@ -33,6 +33,8 @@ import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.types import Task
 
+from cfohlr.tasks import fast_quaternion
+
 if TYPE_CHECKING:
     from cfohlr.config import EnvConfig
     from cfohlr.tasks.benchmarks import TaskSpec
@@ -98,6 +100,7 @@ class _EnvBlock:
     """
 
     def __init__(self, n: int, seed: int, goal_observable: bool, max_idle: int = 64) -> None:
+        fast_quaternion.install()  # the same observations, faster (docs/benchmarks.md)
         self.n = n
         self.seed = seed
         self.goal_observable = goal_observable
