@@ -233,6 +233,15 @@ def lock_holder(path: str | Path) -> int | None:
     return None
 
 
+def in_use_message(folder: str | Path, pid: int | None) -> str:
+    """The one line that refuses a run folder another trainer (PID pid, if known) holds."""
+    if pid is None or pid < 0:
+        return (f"{folder} is in use by another trainer; wait for it to finish, or choose another "
+                "--out")
+    return (f"{folder} is in use by another trainer (PID {pid}); wait for it to finish, stop it "
+            f"(kill {pid}), or choose another --out")
+
+
 class RunLock:
     """The exclusive lock a trainer holds on its checkpoint folder for the whole run (flock on
     `.NAME.lock`, which records the holder's PID). The kernel releases it when the holder dies,
@@ -258,10 +267,7 @@ class RunLock:
                     continue
                 pid = _holder_pid(fd)
                 os.close(fd)
-                who = f"PID {pid}" if pid is not None else "another process"
-                stop = f"stop it (kill {pid}) or " if pid is not None else ""
-                raise RunLockedError(f"{self.file.parent} is in use by another trainer ({who}); wait "
-                                     f"for it to finish, {stop}choose another --out") from None
+                raise RunLockedError(in_use_message(self.file.parent, pid)) from None
         stale = _holder_pid(fd)  # release() empties the file: a PID left means its holder died
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps({"pid": os.getpid(), "since": time.time()}).encode(), 0)
@@ -495,9 +501,9 @@ def _verify(path: Path, name: str, checksums: dict[str, Any]) -> None:
     (checkpoints from before checksums list none and pass)."""
     expected = checksums.get(name)
     if expected is not None and _sha256(path / name) != expected:
-        raise CheckpointError(f"{path}/{name} does not match its sha256 in meta.json: the file was "
-                              "changed or corrupted after it was saved; use an earlier checkpoint "
-                              "or retrain")
+        raise CheckpointError(f"{path}/{name} is truncated or corrupt: its sha256 is not the one "
+                              "meta.json recorded when it was saved; use an earlier checkpoint or "
+                              "retrain")
 
 
 def first_non_finite(tensors: dict[str, torch.Tensor]) -> str | None:

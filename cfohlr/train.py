@@ -7,16 +7,23 @@ A run folder `runs/NAME/` holds the live `progress.csv`, TensorBoard events (`tb
 tensorboard is installed) and `checkpoint/`, the checkpoint folder that is replaced atomically at
 every save. SIGINT/SIGTERM finish the current iteration, save and exit cleanly; `resume=True`
 continues from the saved checkpoint.
+
+A run is reproducible: the same config and seed give bit-identical progress.csv (timing columns
+aside) and weights on one machine, resumed or not (torch's deterministic algorithms are on while
+it trains). It refuses to go on when a loss or a weight stops being finite, leaving the last
+checkpoint as it was, and holds a lock on its folder so that no second trainer writes it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import math
 import os
 import signal
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -28,15 +35,52 @@ from cfohlr.algo.gae import compute_gae
 from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
-from cfohlr.config import Config, to_dict
+from cfohlr.config import Config, ConfigError, to_dict, validate
 from cfohlr.experimental import LEVERS, encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
 from cfohlr.rollout import AgentStep, run_batch
 from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
+from cfohlr.tasks.instructions import ALL_CLASSES
 
 CHECKPOINT_DIR = "checkpoint"
+RUN_FILES = frozenset({"progress.csv", "tb", "train.log", CHECKPOINT_DIR, f".{CHECKPOINT_DIR}.tmp",
+                       f".{CHECKPOINT_DIR}.old", f".{CHECKPOINT_DIR}.lock"})
+"""What a run folder may hold (train.log is the workbench's); a folder with anything else is not
+a run, and a new run refuses it."""
+
+
+class TrainError(RuntimeError):
+    """A run that cannot start or go on (its folder is in use, training diverged); one line."""
+
+
+class TrainingDiverged(TrainError):
+    """A loss or a weight became NaN or inf; nothing of that iteration was written."""
+
+
+class RunFolderError(ValueError):
+    """--out cannot hold this run: a file, a folder that is not a run, a run that needs --resume
+    or has nothing to resume, a config --resume may not change; one line."""
+
+
+def check_run_folder(out: str | Path, resume: bool) -> None:
+    """Raise RunFolderError when `out` cannot take a run: it names a file; a new run's `out`
+    exists and holds anything a run folder does not (RUN_FILES); a resumed run's does not exist
+    (whether it holds a checkpoint is the trainer's check, under the lock). Writes nothing."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file; name a folder for the run")
+    if not out.exists() or resume:
+        if resume and not out.exists():
+            raise RunFolderError(f"nothing to resume in {out}: the folder does not exist; "
+                                 "drop --resume to start a new run")
+        return
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in RUN_FILES)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise RunFolderError(f"--out {out} exists and is not a cfohlr run folder (it holds {shown}); "
+                             "choose a new or empty folder")
 
 
 class TaskSampler:
@@ -87,18 +131,66 @@ class TrainState:
     wall_time_s: float = 0.0
 
 
+@contextlib.contextmanager
+def deterministic_algorithms(device: torch.device) -> Iterator[None]:
+    """Torch's deterministic algorithms on, for a run (restored after). Some CPU kernels add in
+    the order their threads finish when several threads run them: index_put_ with accumulate,
+    the backward of the VAE decoder's gather (`u[idx]` in decode_pairs), reduces with atomic adds
+    above 32k elements, so two runs of one seed parted at the first VAE update. Deterministic,
+    it adds serially, as one thread always did; on CPU that costs nothing measurable. On CUDA an
+    op without a deterministic kernel warns instead of failing."""
+    before = (torch.are_deterministic_algorithms_enabled(),
+              torch.is_deterministic_algorithms_warn_only_enabled())
+    torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
 class Trainer:
     """Owns the agent, optimisers, sampler and run folder of one training run."""
 
     def __init__(self, cfg: Config, out: str | Path, resume: bool = False, quiet: bool = False,
                  benchmark: Benchmark | None = None, sampler: Sampler | None = None):
-        """benchmark and sampler default to the ones cfg.env describes; tests pass small fakes."""
-        self.cfg = cfg
+        """benchmark and sampler default to the ones cfg.env describes; tests pass small fakes.
+
+        Raises ConfigError (a bad value), RunFolderError (an `out` this run cannot use) or
+        ckpt_io.RunLockedError (another trainer holds `out`) before it builds anything."""
+        self.cfg = cfg = validate(cfg, None if benchmark is not None else ALL_CLASSES)
         self.out = Path(out)
         self.quiet = quiet
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise SystemExit("--device cuda was given but CUDA is not available on this machine")
+            raise ConfigError(f"device = {cfg.device!r}: CUDA is not available on this machine "
+                              "(--device cpu)")
+        check_run_folder(self.out, resume)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.lock = ckpt_io.RunLock(self.out / CHECKPOINT_DIR)
+        stale = self.lock.acquire()
+        try:
+            self._start(resume, benchmark, sampler)
+        except BaseException:
+            self.lock.release()
+            raise
+        if stale is not None and not quiet:
+            print(f"took over the lock of {self.out}: its holder, PID {stale}, is no longer running")
+
+    def _start(self, resume: bool, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
+        """With the lock held: settle the folder (a save killed between its renames is finished
+        first), then build benchmark, sampler, agent and optimisers, and restore on resume."""
+        cfg = self.cfg
+        checkpoint = ckpt_io.recover(self.out / CHECKPOINT_DIR, owner=True)
+        if resume and not checkpoint.exists():
+            raise RunFolderError(f"nothing to resume in {self.out}: it has no checkpoint yet; drop "
+                                 "--resume to start a new run")
+        if not resume and checkpoint.exists():
+            raise RunFolderError(f"{self.out} already holds a checkpoint: pass --resume to continue "
+                                 "it, or choose another --out")
+        if self.device.type == "cuda":
+            # cuBLAS reduces in a fixed order only with a fixed workspace (read at its first call).
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         self.benchmark = benchmark or load_benchmark(cfg.env)
@@ -124,16 +216,18 @@ class Trainer:
                                         cfg.env.instances_per_category, cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.state = TrainState()
+        self.saved_iteration: int | None = None
         self.stop_requested = False
+        self.stop_signal: int | None = None
         self.tb = None
-        self.out.mkdir(parents=True, exist_ok=True)
-        if resume and (self.out / CHECKPOINT_DIR).exists():
-            self._restore()
-        elif (self.out / CHECKPOINT_DIR).exists():
-            raise SystemExit(f"{self.out} already holds a checkpoint: pass --resume to continue it, "
-                             "or choose another --out")
-        else:
-            (self.out / "progress.csv").unlink(missing_ok=True)
+        try:
+            if resume:
+                self._restore()
+            else:
+                (self.out / "progress.csv").unlink(missing_ok=True)
+        except BaseException:
+            self.sampler.close()
+            raise
 
     # ---------------------------------------------------------------- one iteration (Algorithm 1)
     def iteration(self) -> dict[str, float]:
@@ -263,9 +357,27 @@ class Trainer:
 
     # ---------------------------------------------------------------- loop, logging, saving
     def run(self) -> Path:
+        """Train to train.total_env_steps (or until SIGINT / SIGTERM: then stop_signal holds it),
+        saving every train.checkpoint_every iterations and at the end; returns the checkpoint
+        folder. Raises TrainingDiverged, without saving, when a loss or weight is not finite."""
         cfg = self.cfg
         total = cfg.train.total_env_steps
         prev_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            with deterministic_algorithms(self.device):
+                self._loop(total)
+        finally:
+            self.sampler.close()
+            for s, h in prev_handlers.items():
+                signal.signal(s, h)
+            self.lock.release()
+        if self.stop_requested and not self.quiet:
+            print(f"stopped by signal after {self.state.env_steps} env steps; resume with --resume")
+        return self.out / CHECKPOINT_DIR
+
+    def _loop(self, total: int) -> None:
+        """Iterations to `total` env steps or a stop signal: check, log, save."""
+        cfg = self.cfg
         self._open_tensorboard()
         bar = None
         if not self.quiet:
@@ -276,6 +388,7 @@ class Trainer:
         try:
             while self.state.env_steps < total and not self.stop_requested:
                 row = self.iteration()
+                self._check_finite(row)
                 self._log(row)
                 if bar is not None:
                     bar.update(min(row["env_steps"], total) - bar.n)
@@ -289,17 +402,34 @@ class Trainer:
                 bar.close()
             if self.tb is not None:
                 self.tb.close()
-            self.sampler.close()
-            for s, h in prev_handlers.items():
-                signal.signal(s, h)
-        if self.stop_requested and not self.quiet:
-            print(f"stopped by signal after {self.state.env_steps} env steps; resume with --resume")
-        return self.out / CHECKPOINT_DIR
+
+    def _check_finite(self, row: dict[str, float]) -> None:
+        """Raise TrainingDiverged naming the first quantity that is NaN or inf after this iteration:
+        a loss (in update order: VAE, then PPO), another progress value (e.g. action_std, the exp of
+        a huge log-std) but the diagnostics, or a weight. Nothing of the iteration is written yet."""
+        # Diagnostics (belief/*, gate/*) may be NaN by design, e.g. a read-out with one goal held.
+        order = ([k for k in row if k.startswith("vae/")] + [k for k in row if k.startswith("ppo/")]
+                 + [k for k in row if not k.startswith(("vae/", "ppo/", "belief/", "gate/"))])
+        bad = next((f"{k} = {row[k]}" for k in order if not math.isfinite(row[k])), None)
+        if bad is None:
+            for prefix, module in (("agent.", self.agent), ("obs_rms.", self.obs_rms),
+                                   ("reward_scaler.", self.reward_scaler)):
+                name = ckpt_io.first_non_finite(dict(module.state_dict()))
+                if name is not None:
+                    bad = f"the weight {prefix}{name}"
+                    break
+        if bad is None:
+            return
+        kept = (f"the checkpoint of iteration {self.saved_iteration} is kept as it was"
+                if self.saved_iteration is not None else "no checkpoint was saved")
+        raise TrainingDiverged(f"training diverged at iteration {self.state.iteration}: {bad} is not "
+                               f"finite; stopped, {kept} (try smaller --ppo.lr / --vae.lr)")
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         if self.stop_requested:  # a second signal: the user insists
             raise KeyboardInterrupt
         self.stop_requested = True
+        self.stop_signal = signum
         if not self.quiet:
             print(f"\n{signal.Signals(signum).name}: finishing this iteration, then saving ...")
 
@@ -332,9 +462,11 @@ class Trainer:
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
-        return ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta, self.agent, self.obs_rms,
+        path = ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta, self.agent, self.obs_rms,
                             self.reward_scaler, optim, copy_in={"progress.csv": self.out / "progress.csv"},
                             resume_tensors=self.vae_buffer.state_tensors())
+        self.saved_iteration = self.state.iteration
+        return path
 
     def _restore(self) -> None:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
@@ -343,8 +475,8 @@ class Trainer:
             free = ("train.", "device", *(f"experimental.{m.NAME}" for m in LEVERS
                                           if getattr(m, "CHANGEABLE_ON_RESUME", False)))
             if any(not k.startswith(free) for k in changed):
-                raise SystemExit(f"--resume: the config differs from the checkpoint's in {changed}; "
-                                 "only train.*, device and schedules may change on resume")
+                raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
+                                     "only train.*, device and schedules may change on resume")
         self.agent.load_state_dict(ck.agent.state_dict())
         self.obs_rms.load_state_dict(ck.obs_rms.state_dict())
         self.reward_scaler.load_state_dict(ck.reward_scaler.state_dict())
@@ -358,6 +490,7 @@ class Trainer:
         self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
         self.state = TrainState(iteration=int(ck.meta["iteration"]), env_steps=int(ck.meta["env_steps"]),
                                 wall_time_s=float(ck.meta["wall_time_s"]))
+        self.saved_iteration = self.state.iteration
         # Rows logged after the last save belong to iterations that will be run again.
         ckpt_progress = self.out / CHECKPOINT_DIR / "progress.csv"
         if ckpt_progress.exists():

@@ -10,10 +10,12 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
+from safetensors.torch import load_file
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import TrainConfig, preset
-from cfohlr.train import Trainer
+from cfohlr.train import RunFolderError, Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "cfohlr"]
@@ -47,7 +49,7 @@ def test_cli_smoke_run_writes_a_loadable_checkpoint(tmp_path):
 
 def test_refuses_to_overwrite_a_run_without_resume(tmp_path):
     Trainer(smoke(1), tmp_path / "r", quiet=True).run()
-    with pytest.raises(SystemExit, match="--resume"):
+    with pytest.raises(RunFolderError, match="--resume"):
         Trainer(smoke(1), tmp_path / "r", quiet=True)
 
 
@@ -69,7 +71,7 @@ def wait_for(path: Path, timeout: float = 120) -> None:
         time.sleep(0.1)
 
 
-def test_sigterm_saves_and_exits_cleanly(tmp_path):
+def test_sigterm_saves_and_exits_with_143(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(CLI + ["train", "--preset", "smoke", "--out", str(out), "--quiet",
                                    "--train.total-env-steps", "1000000"], cwd=ROOT,
@@ -77,7 +79,7 @@ def test_sigterm_saves_and_exits_cleanly(tmp_path):
     wait_for(out / "progress.csv")
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]  # stopped (saved), not finished
     ck = ckpt_io.load(out)
     assert ck.meta["env_steps"] == ck.meta["iteration"] * preset("smoke").steps_per_iter
     assert len(rows(out / "progress.csv")) == ck.meta["iteration"]
@@ -105,12 +107,13 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     assert ck.meta["env_steps"] == int(steps)
     a, b = rows(full / "progress.csv"), rows(out / "progress.csv")
     assert [r["iteration"] for r in b] == [str(i) for i in range(1, n_iter + 1)]
-    # Weights, optimisers, RNGs and the VAE buffer are restored: only float noise may differ.
-    for x, y in zip(a, b):
-        for key in ("vae/total", "ppo/value_loss", "return_r1"):
-            assert abs(float(x[key]) - float(y[key])) <= 1e-3 * (1 + abs(float(x[key]))), (x, y, key)
-    resumed_at = saved["iteration"]
-    assert a[resumed_at]["return_r1"] == b[resumed_at]["return_r1"]  # first resumed collection
+    # Weights, optimisers, RNGs and the VAE buffer are restored: the resumed run is bit-identical.
+    skip = {"wall_time_s", "steps_per_s", "collect_steps_per_s"}
+    for x, y in zip(a, b, strict=True):
+        assert {k: v for k, v in x.items() if k not in skip} == {k: v for k, v in y.items() if k not in skip}
+    wa = load_file(full / "checkpoint" / "model.safetensors")
+    wb = load_file(out / "checkpoint" / "model.safetensors")
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_frozen_encoder_stops_training_but_the_policy_goes_on(tmp_path):

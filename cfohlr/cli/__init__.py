@@ -10,6 +10,8 @@ arguments.
 from __future__ import annotations
 
 import importlib
+import os
+import signal
 import sys
 
 HELP = """usage: cfohlr COMMAND [...]
@@ -29,7 +31,8 @@ COMMANDS = ("train", "info", "evaluate", "latents", "export-figures", "ship", "r
 
 def main(argv: list[str] | None = None) -> int:
     """Run `cfohlr COMMAND ARGS...` (argv without the program name; default sys.argv[1:]);
-    returns the exit status: 0 done, 1 failed (one line on stderr), 2 bad usage."""
+    returns the exit status: 0 done, 1 failed (one line on stderr), 2 bad usage, 128 + N
+    stopped by signal N (130 Ctrl-C, 143 SIGTERM; 141 when the reader of stdout went away)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(HELP)
@@ -38,8 +41,19 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"cfohlr: unknown command {command!r}\n\n{HELP}", file=sys.stderr)
         return 2
-    module = importlib.import_module(f"cfohlr.cli.{command.replace('-', '_')}")
-    return module.main(rest)
+    try:
+        module = importlib.import_module(f"cfohlr.cli.{command.replace('-', '_')}")
+        status = module.main(rest)
+        sys.stdout.flush()  # a closed pipe shows here, inside the try, not at interpreter exit
+        return status
+    except BrokenPipeError:
+        # `cfohlr info X | head`: the reader left. Quiet, like other Unix tools; stdout goes to
+        # /dev/null so the interpreter's final flush does not complain either.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+    except KeyboardInterrupt:
+        print(f"cfohlr {command}: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
 
 
 if __name__ == "__main__":

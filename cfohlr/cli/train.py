@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
 
 def main(argv: list[str]) -> int:
-    """Train a preset (any Config field overridable, tyro syntax); 0 done, 1 failed, 2 bad usage."""
-    import tyro
-
+    """Train a preset (any Config field overridable, tyro syntax); 0 done, 1 failed, 2 bad usage,
+    128 + N stopped by signal N after saving (130 SIGINT, 143 SIGTERM)."""
     from cfohlr import checkpoint as ckpt_io
-    from cfohlr.config import PRESETS, Config, from_dict, preset
-    from cfohlr.train import CHECKPOINT_DIR, train
+    from cfohlr.config import PRESETS
+
+    def fail(message: str, status: int) -> int:
+        print(f"cfohlr train: {message}", file=sys.stderr)
+        return status
 
     parser = argparse.ArgumentParser(
         prog="cfohlr train", add_help=False,
@@ -29,6 +32,16 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("-h", "--help", action="store_true")
     known, rest = parser.parse_known_args(argv)
+    # A folder another trainer holds is refused first, before the slow imports.
+    if known.out is not None and (pid := ckpt_io.lock_holder(Path(known.out) / "checkpoint")):
+        return fail(ckpt_io.in_use_message(known.out, pid), 1)
+
+    import tyro
+
+    from cfohlr.config import Config, ConfigError, config_problems, from_dict, preset
+    from cfohlr.tasks.instructions import ALL_CLASSES
+    from cfohlr.train import CHECKPOINT_DIR, RunFolderError, Trainer, TrainError, check_run_folder
+
     if known.help:
         parser.print_help()
         print("\nConfig fields:")
@@ -37,20 +50,46 @@ def main(argv: list[str]) -> int:
     default = preset(known.preset)
     if known.resume:
         if known.out is None:
-            print("cfohlr train: --resume needs --out RUN_FOLDER", file=sys.stderr)
-            return 2
-        saved = Path(known.out) / CHECKPOINT_DIR / "config.json"
+            return fail("--resume needs --out RUN_FOLDER", 2)
+        try:
+            check_run_folder(known.out, resume=True)
+        except RunFolderError as e:
+            return fail(str(e), 2)
+        # A save killed between its two renames is finished here, as load does.
+        saved = ckpt_io.resolve(Path(known.out) / CHECKPOINT_DIR) / "config.json"
         if not saved.exists():
-            print(f"cfohlr train: nothing to resume in {known.out} (no {saved}); "
-                  "drop --resume to start a new run", file=sys.stderr)
-            return 2
-        default = from_dict(ckpt_io.upgrade_config(json.loads(saved.read_text())))
+            return fail(f"nothing to resume in {known.out} (no {saved}); drop --resume to start a "
+                        "new run", 2)
+        try:
+            default = from_dict(ckpt_io.upgrade_config(json.loads(saved.read_text())))
+        except (ckpt_io.CheckpointError, TypeError, ValueError) as e:
+            return fail(f"{saved} is not a readable config ({e}); the checkpoint is corrupt", 1)
     cfg = tyro.cli(Config, default=default, args=rest, prog="cfohlr train")
+    # Every bad value is named before any env or model is built.
+    problems = config_problems(cfg, ALL_CLASSES)
+    if problems:
+        for line in problems:
+            print(f"cfohlr train: {line}", file=sys.stderr)
+        return 2
+    if cfg.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            return fail(f"device = {cfg.device!r}: CUDA is not available on this machine "
+                        "(--device cpu)", 2)
     out = known.out or f"runs/{known.preset}-{cfg.variant}-s{cfg.seed}"
+    trainer = None
     try:
-        path = train(cfg, out, resume=known.resume, quiet=known.quiet)
-    except ckpt_io.CheckpointError as e:
-        print(f"cfohlr train: {e}", file=sys.stderr)
-        return 1
+        trainer = Trainer(cfg, out, resume=known.resume, quiet=known.quiet)
+        path = trainer.run()
+    except (ConfigError, RunFolderError) as e:
+        return fail(str(e), 2)
+    except (ckpt_io.CheckpointError, TrainError) as e:
+        return fail(str(e), 1)
+    except KeyboardInterrupt:
+        if trainer is None:
+            return fail("interrupted while starting: nothing was trained or saved", 128 + signal.SIGINT)
+        return fail("interrupted twice: stopped without saving this iteration; the last "
+                    "checkpoint is kept (--resume continues from it)", 128 + signal.SIGINT)
     print(f"checkpoint: {path}")
-    return 0
+    return 128 + trainer.stop_signal if trainer.stop_signal is not None else 0
