@@ -41,7 +41,8 @@ method = c1.segmented_control("Embedding", ["tsne", "pca"], default="tsne",
                               format_func=str.upper) or "tsne"
 points = c2.slider("Points per episode", 1, min(200, latent.n_steps), min(20, latent.n_steps))
 categories = list(dict.fromkeys(latent.categories))
-category = c3.selectbox("Category of the local view", categories)
+session.keep_valid("task", categories)
+category = c3.selectbox("Category of the local view", categories, key="task", bind="query-params")
 stride = cached.stride_for(latent, points)
 
 scores = cached.separation(latent, stride)

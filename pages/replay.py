@@ -1,8 +1,8 @@
 """Replay: record a meta-episode headlessly and play it in a 3-D viser scene next to its reward,
 success and z_t.
 
-The page's layout is the same on every run, whatever is chosen: title, controls, then the
-two columns (3-D scene | player and chart). The player is a timed fragment; Streamlit writes
+The page's layout is the same on every run, whatever is chosen: title, controls, the 3-D
+scene, then two columns (player | chart). The player is a timed fragment; Streamlit writes
 a fragment's output at the place it had in the run that drew it, so a run that left that place
 out (a task not recorded yet, a changed checkpoint) made the next timed update write into a
 place that no longer existed, and the browser blanked the page ("Bad delta path index",
@@ -26,6 +26,9 @@ SLIDER_N = "replay-slider-n"  # the seek slider's generation (see player)
 
 st.title("Replay")
 top = st.container()
+# The scene spans the page: viser lays its panel out as a bottom sheet over the scene in a
+# frame narrower than 576 px, and as a minimised bar above that.
+view = st.container()
 left, right = st.columns([1, 1], gap="medium")
 
 
@@ -91,7 +94,7 @@ else:
         scene.seek(int(wanted) if wanted.isdigit() else 0)
     st.session_state[SHOWN] = str(file)
 
-with left:
+with view:
     if rec is None:
         if request is not None:
             st.info("Press **Record** to run this meta-episode (one task, both rollouts) and "
@@ -101,7 +104,7 @@ with left:
         st.caption(" · ".join(f"{k}: success {v['success']:.0f}, return {v['return']:.1f}"
                               for k, v in summary.items())
                    + f" · _{rec.meta.get('instruction', '')}_")
-        st.iframe(scene.url, height=600)
+        st.iframe(scene.url, height=460)
         st.caption(f"3-D scene of this browser session, served by viser at {scene.url} (drag: "
                    "orbit; its panel, minimised at the top, has the same controls).")
 
@@ -127,11 +130,16 @@ def player() -> None:
         st.caption("The player appears once this meta-episode is recorded.")
         return
     last = scene.n_frames - 1
-    c1, c2, c3 = st.columns([1, 1, 3], vertical_alignment="bottom")
-    c1.button("Play", on_click=scene.play, icon=":material/play_arrow:", key="replay-play")
-    c2.button("Pause", on_click=scene.pause, icon=":material/pause:", key="replay-pause")
-    st.session_state.setdefault("replay-speed", scene.speed)
-    c3.slider("Speed", 0.25, 4.0, step=0.25, key="replay-speed", on_change=_speed)
+    c1, c2, c3 = st.columns([1, 1, 1.5], vertical_alignment="bottom")
+    c1.button("Play", on_click=scene.play, icon=":material/play_arrow:", key="replay-play",
+              width="stretch")
+    c2.button("Pause", on_click=scene.pause, icon=":material/pause:", key="replay-pause",
+              width="stretch")
+    # value= always (not only the first time, through st.session_state): a slider the browser
+    # draws anew starts at the value given, and without one at its minimum, which it then sent
+    # back as the user's choice.
+    c3.slider("Speed", 0.25, 4.0, value=float(scene.speed), step=0.25, key="replay-speed",
+              on_change=_speed)
     # The slider follows playback as a new widget (a new key) at each frame it shows: a value
     # written into one widget raced with the browser, which could send the value it had before
     # (it had not drawn the write yet), and that read as a seek and stopped playback. A new
@@ -151,7 +159,7 @@ def player() -> None:
                     + (f"playing at {scene.speed:g}x" if scene.playing else "paused"))
         m[1].metric("Rollout", r["rollout"])
         m[2].metric("Step", r["step"])
-        m[3].metric("Reward", f"{r['reward']:.3f}")
+        m[3].metric("Reward", f"{r['reward']:.2f}", help=f"{r['reward']:.4f}")
         m[4].metric("Success", f"{r['success']:.0f}")
     n = scene.n_clients()
     st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
@@ -161,10 +169,11 @@ def player() -> None:
         st.rerun(scope="app")
 
 
-with right:
+with left:
     # Set before the player runs: in this full run it must not ask for another one.
     cursor = st.session_state[CHART_FRAME] = scene.frame
     player()
+with right:
     if rec is not None and file is not None and request is not None:
         base = cached.episode_figure(str(file), file.stat().st_mtime)
         st.plotly_chart(cached.with_cursor(base, cursor), key="replay-episode")

@@ -72,7 +72,7 @@ def live() -> None:
     job = jobs[st.session_state[RUN_KEY]]
     row = job.last_row()
     status = job.status()
-    c1, c2, c3, c4, c5 = st.columns(5)
+    c1, c2, c3, c4, c5 = st.columns([1.2, 1.8, 1.3, 1, 1])
     c1.metric("Status", status)
     done = int(float(row["env_steps"])) if row else 0
     c2.metric("Env steps", f"{done:,} / {job.total_env_steps:,}")

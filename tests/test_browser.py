@@ -1,15 +1,21 @@
 """The workbench in a real browser: `streamlit run workbench/app.py` on a free loopback port, driven
-by playwright with Debian's chromium (headless). Every page opens, an edited instruction changes
-the gate chart, the replay's viser canvas connects. Screenshots go to tests/artifacts/."""
+by playwright with Debian's chromium (headless). Every page opens; three picks in the sidebar
+each stick; an edited instruction changes the gate chart; the replay's viser canvas connects and
+the page survives changing split, steps and checkpoint after a recording is shown; a replay link
+reopens its frame. Throughout, the page may ask nothing of a host beyond the loopback and the
+console may show no error. Screenshots: one per page in docs/img/ (docs/workbench.md and the
+README show them), the others in tests/artifacts/."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import socket
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +26,9 @@ import torch
 CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "tests" / "artifacts"
+DOC_IMAGES = ROOT / "docs" / "img"
+MAX_DOC_IMAGE = 300_000
+"""Bytes: docs/img/ PNGs are kept small (a 256-colour palette)."""
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                  "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync",
@@ -27,6 +36,14 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 PAGES = {"overview": "CFOHLR workbench", "latents": "Latent space", "gates": "Expert gates",
          "replay": "Replay", "evaluation": "Evaluation", "training": "Training"}
+NAV = {"overview": "Overview", "latents": "Latent space", "gates": "Expert gates",
+       "replay": "Replay", "evaluation": "Evaluation", "training": "Training"}
+CHECKPOINTS = ("smoke-a-s0", "smoke-b-s0", "smoke-c-s1")
+LOOPBACK = {"127.0.0.1", "localhost", "[::1]", "::1"}
+# Opened at /PAGE, Streamlit's frontend first looks for its server under that path (an app
+# served below a base URL), gets 404 and falls back to /: its own probe, logged as a console
+# error by the browser. Nothing else is allowed.
+_BASE_PATH_PROBE = re.compile(r"^http://127\.0\.0\.1:\d+/[a-z]+/_stcore/(health|host-config)$")
 
 if not CHROMIUM.exists():
     pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium): no browser to drive",
@@ -40,16 +57,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _make_checkpoint(path: Path) -> None:
+def _make_checkpoint(path: Path, seed: int = 0) -> None:
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.config import preset
     from cfohlr.models.factory import build_modules
 
-    cfg = dataclasses.replace(preset("smoke"), variant="cfohlr")
-    torch.manual_seed(0)
+    cfg = dataclasses.replace(preset("smoke"), variant="cfohlr", seed=seed)
+    torch.manual_seed(seed)
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 384, "n_components": 1}
     agent, obs_rms, scaler = build_modules(cfg, **sizes)
-    ckpt_io.save(path, cfg, {**sizes, "variant": "cfohlr", "benchmark": "smoke", "seed": 0,
+    ckpt_io.save(path, cfg, {**sizes, "variant": "cfohlr", "benchmark": "smoke", "seed": seed,
                              "iteration": 2, "env_steps": 640, "wall_time_s": 3.0},
                  agent, obs_rms, scaler)
     (path / "progress.csv").write_text(
@@ -58,9 +75,15 @@ def _make_checkpoint(path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    roots = tmp_path_factory.mktemp("browser")
-    _make_checkpoint(roots / "checkpoints" / "smoke-cfohlr-s0")
+def roots(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("browser")
+    for i, name in enumerate(CHECKPOINTS):
+        _make_checkpoint(base / "checkpoints" / name, seed=i)
+    return base
+
+
+@pytest.fixture(scope="module")
+def server(roots: Path) -> Iterator[str]:
     port = _free_port()
     env = {**os.environ, "CFOHLR_CHECKPOINT_ROOTS": str(roots / "checkpoints"),
            "CFOHLR_RUNS_DIR": str(roots / "runs"), "CFOHLR_VISER_PORT": str(_free_port())}
@@ -95,25 +118,80 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         log.close()
 
 
+@dataclasses.dataclass
+class Watch:
+    """What the browser asked of other hosts and what its console reported as errors."""
+
+    outside: list[str] = dataclasses.field(default_factory=list)
+    errors: list[str] = dataclasses.field(default_factory=list)
+
+    def on_request(self, request) -> None:
+        url = urllib.parse.urlsplit(request.url)
+        if url.scheme in ("http", "https", "ws", "wss") and url.hostname not in LOOPBACK:
+            self.outside.append(request.url)
+
+    def on_console(self, message) -> None:
+        if message.type != "error":
+            return
+        where = (message.location or {}).get("url", "")
+        if "Failed to load resource" in message.text and _BASE_PATH_PROBE.match(where):
+            return
+        self.errors.append(f"{message.text} ({where})")
+
+    def check(self) -> None:
+        """Fail on anything seen since the last check."""
+        outside, errors = self.outside[:], self.errors[:]
+        self.outside.clear()
+        self.errors.clear()
+        assert not outside, f"requests beyond the loopback: {outside}"
+        assert not errors, f"console errors: {errors}"
+
+
 @pytest.fixture(scope="module")
-def page(server: str) -> Iterator[sync_api.Page]:
+def browser_page(server: str) -> Iterator[tuple[sync_api.Page, Watch]]:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    watch = Watch()
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        tab = browser.new_page(viewport={"width": 1500, "height": 1900})
+        tab = browser.new_page(viewport={"width": 1440, "height": 1000})
         tab.set_default_timeout(120_000)
-        yield tab
+        tab.on("request", watch.on_request)
+        tab.on("websocket", lambda ws: watch.on_request(ws))
+        tab.on("console", watch.on_console)
+        yield tab, watch
         browser.close()
 
 
-def _open(page: sync_api.Page, server: str, name: str) -> None:
-    page.goto(f"{server}/{'' if name == 'overview' else name}")
-    page.get_by_role("heading", name=PAGES[name]).first.wait_for()
-    # Streamlit shows a running indicator while the script runs; wait for it to settle.
-    page.wait_for_function("() => !document.querySelector('[data-testid=\"stStatusWidget\"]')"
-                           " || document.querySelector('[data-testid=\"stStatusWidget\"]')"
-                           ".innerText.indexOf('Running') < 0")
+@pytest.fixture()
+def page(browser_page: tuple[sync_api.Page, Watch]) -> Iterator[sync_api.Page]:
+    """The tab; after each test, no request beyond the loopback and no console error."""
+    tab, watch = browser_page
+    watch.check()  # left over from an earlier test's teardown: counted there
+    yield tab
+    watch.check()
+
+
+def _settled(page: sync_api.Page) -> None:
+    """Wait until the script has run (Streamlit's status widget offers Stop while it runs, and
+    skeletons stand in for elements not drawn yet) and the charts are drawn."""
+    page.wait_for_function(
+        "() => { const w = document.querySelector('[data-testid=\"stStatusWidget\"]');"
+        " return (!w || !/Running|Stop/.test(w.innerText))"
+        " && !document.querySelector('[data-testid=\"stSkeleton\"]') }")
     _charts_drawn(page)
+
+
+def _open(page: sync_api.Page, server: str, name: str, query: str = "") -> None:
+    page.goto(f"{server}/{'' if name == 'overview' else name}{query}")
+    page.get_by_role("heading", name=PAGES[name]).first.wait_for()
+    _settled(page)
+
+
+def _go(page: sync_api.Page, name: str) -> None:
+    """Switch page as a user does: the sidebar's navigation (the session and URL state stay)."""
+    page.locator("[data-testid='stSidebarNav']").get_by_role("link", name=NAV[name]).click()
+    page.get_by_role("heading", name=PAGES[name]).first.wait_for()
+    _settled(page)
 
 
 def _charts_drawn(page: sync_api.Page) -> None:
@@ -128,9 +206,52 @@ def _shot(page: sync_api.Page, name: str) -> None:
     page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
 
 
+def _doc_shot(page: sync_api.Page, name: str, height: int | None = None) -> None:
+    """docs/img/workbench-NAME.png: the visible window (`height` px tall for this picture), as a
+    256-colour PNG (small in git)."""
+    from PIL import Image
+
+    DOC_IMAGES.mkdir(parents=True, exist_ok=True)
+    raw = ARTIFACTS / f"doc-{name}.png"
+    size = page.viewport_size
+    if height is not None and size is not None:
+        page.set_viewport_size({"width": size["width"], "height": height})
+        page.wait_for_timeout(1000)
+        _settled(page)
+    try:
+        page.screenshot(path=str(raw))
+    finally:
+        if height is not None and size is not None:
+            page.set_viewport_size(size)
+    out = DOC_IMAGES / f"workbench-{name}.png"
+    Image.open(raw).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT).save(
+        out, optimize=True)
+    assert out.stat().st_size < MAX_DOC_IMAGE, f"{out}: {out.stat().st_size:,} bytes"
+
+
 def _no_exception(page: sync_api.Page) -> None:
     errors = page.locator("[data-testid='stException']")
     assert errors.count() == 0, errors.first.inner_text()
+
+
+def _picker(page: sync_api.Page) -> sync_api.Locator:
+    return page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']").first
+
+
+def _pick(page: sync_api.Page, name: str) -> None:
+    """Choose a checkpoint in the sidebar as a user does: open, type to filter, Enter."""
+    picker = _picker(page)
+    picker.click()
+    page.keyboard.type(name)
+    page.get_by_role("option", name=f"smoke · {name}").wait_for()
+    page.keyboard.press("Enter")
+    page.wait_for_timeout(500)
+    _settled(page)
+
+
+def _shown_checkpoint(page: sync_api.Page) -> str:
+    """The folder named by the sidebar card (its last line)."""
+    return page.locator("[data-testid='stSidebar'] code").last.inner_text().strip()
 
 
 @pytest.mark.parametrize("name", list(PAGES))
@@ -139,6 +260,20 @@ def test_every_page_opens(page: sync_api.Page, server: str, name: str) -> None:
     _no_exception(page)
     assert page.get_by_text("smoke", exact=False).first.is_visible()  # the sidebar card
     _shot(page, f"page_{name}")
+    if name == "overview":
+        _doc_shot(page, "overview")
+
+
+def test_three_successive_picks_each_stick(page: sync_api.Page, server: str, roots: Path) -> None:
+    _open(page, server, "overview")
+    for name in ("smoke-c-s1", "smoke-a-s0", "smoke-b-s0"):
+        _pick(page, name)
+        page.wait_for_timeout(1500)  # a dropped pick snapped back after the next rerun
+        assert _picker(page).locator("input").input_value() == f"smoke · {name}"
+        assert Path(_shown_checkpoint(page)) == (roots / "checkpoints" / name).resolve()
+        assert f"checkpoint=checkpoints%2F{name}" in page.url \
+            or f"checkpoint=checkpoints/{name}" in page.url
+    _no_exception(page)
 
 
 def test_latent_views_draw(page: sync_api.Page, server: str) -> None:
@@ -153,6 +288,8 @@ def test_latent_views_draw(page: sync_api.Page, server: str) -> None:
     _charts_drawn(page)
     _no_exception(page)
     _shot(page, "latents_views")
+    page.get_by_role("heading", name="Holistic view: all categories").scroll_into_view_if_needed()
+    _doc_shot(page, "latents")
 
 
 def _total_variation(page: sync_api.Page) -> str:
@@ -176,26 +313,99 @@ def test_typing_an_instruction_changes_the_gate_chart(page: sync_api.Page, serve
     assert bars.inner_html() != before
     _no_exception(page)
     _shot(page, "gates_edited")
+    page.get_by_role("heading", name="Edit an instruction").scroll_into_view_if_needed()
+    _doc_shot(page, "gates")
 
 
-def test_replay_shows_a_connected_viser_canvas(page: sync_api.Page, server: str) -> None:
-    _open(page, server, "replay")
+def _frame_shown(page: sync_api.Page) -> int:
+    return int(page.evaluate(
+        "() => { const m = [...document.querySelectorAll('[data-testid=\"stMetric\"]')]"
+        ".find(m => m.innerText.startsWith('Frame')); "
+        "return m ? parseInt(m.innerText.split('\\n').pop()) : -1 }"))
+
+
+def _replay_renders(page: sync_api.Page, watch: Watch) -> None:
+    """The page is still there a few player updates later (a blanked page lost its heading),
+    with no exception and no console error."""
+    page.wait_for_timeout(2500)  # five timed updates of the player
+    _settled(page)
+    assert page.get_by_role("heading", name="Replay").first.is_visible()
+    assert page.get_by_text("Task class").first.is_visible()
+    _no_exception(page)
+    watch.check()
+
+
+def test_replay_records_plays_and_survives_every_change(
+        browser_page: tuple[sync_api.Page, Watch], page: sync_api.Page, server: str) -> None:
+    _, watch = browser_page
+    _open(page, server, "overview")
+    _pick(page, "smoke-a-s0")
+    _go(page, "replay")
     record = page.get_by_role("button", name="Record", exact=True)
     record.wait_for()  # count() does not wait: on a slow render the click was skipped
     record.click()
     frame = page.frame_locator("iframe[src*='127.0.0.1']").first
     frame.locator("canvas").first.wait_for(state="visible")
-    # The page reports the viewers connected to its viser server (polled every 0.5 s).
+    # The page reports the viewers connected to this session's viser server.
     page.get_by_text("1 viewer connected").wait_for()
     page.get_by_role("button", name="Play", exact=True).click()
-    # Playback runs in the workbench process; the page polls it: the frame shown moves on.
+    # Playback runs in the workbench process; the page polls it: the frame shown moves on and
+    # the seek slider follows it.
     page.wait_for_function(
         "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
         "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 10)")
+    slider = page.locator("[data-testid='stSlider']").filter(has_text="Frame")
+    assert int(slider.locator("input[type=range]").input_value()) > 0
     page.get_by_role("button", name="Pause", exact=True).click()
-    page.wait_for_timeout(1000)
+    page.wait_for_timeout(1500)
+    _settled(page)
     _no_exception(page)
+    # Without a GPU the viewer says so in a notice over the scene: closed for the picture.
+    notice = frame.locator("#webgl-software-rendering .mantine-Notification-closeButton")
+    if notice.count():
+        notice.first.click()
+        page.wait_for_timeout(500)
     _shot(page, "replay")
+    _doc_shot(page, "replay", height=1450)
+    watch.check()
+    # Every control that used to blank the page once a recording was shown.
+    split = page.get_by_role("radiogroup", name="Split")
+    other = next(s for s in ("train", "test") if not split.get_by_role(
+        "radio", name=s).is_checked())
+    split.get_by_text(other, exact=True).click()
+    _replay_renders(page, watch)
+    steps = page.get_by_label("Steps per rollout")
+    steps.fill("20")
+    steps.press("Enter")
+    _replay_renders(page, watch)
+    _pick(page, "smoke-b-s0")
+    _replay_renders(page, watch)
+    caption = page.get_by_text("(change it in the sidebar)").first.inner_text()
+    assert "smoke-b-s0" in caption  # the page follows the sidebar
+
+
+def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -> None:
+    _open(page, server, "overview")
+    _pick(page, "smoke-a-s0")
+    _go(page, "replay")
+    if page.get_by_role("button", name="Record", exact=True).count():
+        page.get_by_role("button", name="Record", exact=True).click()
+    page.get_by_role("button", name="Play", exact=True).click()
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
+        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 5)")
+    page.get_by_role("button", name="Pause", exact=True).click()
+    page.wait_for_function("() => new URL(location.href).searchParams.get('frame')")
+    page.wait_for_timeout(1500)
+    frame = int(urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query)["frame"][0])
+    assert _frame_shown(page) == frame
+    link = page.url
+    page.goto(link)  # a reload, or the link opened elsewhere: a new session
+    page.get_by_role("heading", name="Replay").first.wait_for()
+    page.get_by_text("1 viewer connected").wait_for()
+    _settled(page)
+    assert _frame_shown(page) == frame
+    assert Path(_shown_checkpoint(page)).name == "smoke-a-s0"
 
 
 def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, server: str) -> None:
@@ -208,12 +418,13 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
     _charts_drawn(page)
     _no_exception(page)
     _shot(page, "training_finished")
+    _doc_shot(page, "training")
     # The finished run is in the picker now. While the sidebar reruns with the new option list,
     # a stale picker (without the run) can still be in the page, or be the one that opens: open
     # it, filter by typing as a user would (the dropdown renders only its first few options),
     # and look again after a rerun if the run is not listed yet.
     picker = page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']")
-    option = page.get_by_role("option", name="runs/browser-smoke")
+    option = page.get_by_role("option", name="smoke · runs/browser-smoke")
     deadline = time.monotonic() + 120
     while True:
         sync_api.expect(picker).to_have_count(1, timeout=30_000)
@@ -233,9 +444,12 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
 def test_evaluation_run_fills_the_table_and_bars(page: sync_api.Page, server: str) -> None:
     _open(page, server, "evaluation")
     page.locator("[data-testid='stExpander'] summary").filter(has_text="Run an evaluation").click()
+    page.get_by_label("Goals per class").fill("2")
     page.get_by_role("button", name="Evaluate 1 checkpoint(s)").click()
     page.locator("[data-testid='stDataFrame']").first.wait_for()
     page.locator(".js-plotly-plot").first.wait_for()
     _charts_drawn(page)
     _no_exception(page)
     _shot(page, "evaluation_done")
+    page.get_by_role("heading", name="Evaluation").first.scroll_into_view_if_needed()
+    _doc_shot(page, "evaluation")

@@ -640,3 +640,25 @@ def test_tables_have_csv_and_latex_buttons(with_checkpoint: Path) -> None:
     button(at, "Run counterfactual").click().run()
     labels = [b.label for b in at.get("download_button")]
     assert "CSV" in labels and "LaTeX" in labels
+
+
+# ------------------------------------------------------------------------------ the URL
+
+
+def test_a_replay_link_reopens_task_instance_and_frame(with_checkpoint: Path) -> None:
+    at = app("replay")
+    split = "train" if at.radio(key="split").value == "test" else "test"  # not the default
+    at.radio(key="split").set_value(split).run()
+    at.number_input(key="instance").set_value(1).run()
+    if any(b.label == "Record" for b in at.button):
+        button(at, "Record").click().run()
+    # A new session from a shared link: /replay?checkpoint=...&split=...&task=...&instance=1
+    link = AppTest.from_file(APP, default_timeout=180)
+    link.query_params.update({"checkpoint": "checkpoints/smoke-cfohlr-s0", "split": split,
+                              "task": "reach-v3", "instance": "1", "frame": "50"})
+    link.switch_page("../pages/replay.py").run()
+    no_exception(link)
+    assert link.radio(key="split").value == split
+    assert link.selectbox(key="task").value == "reach-v3"
+    assert link.number_input(key="instance").value == 1
+    assert scene_of(link).frame == 50 and frame_slider(link).value == 50
