@@ -350,10 +350,14 @@ def test_comparison_pools_seeds_of_a_variant(tmp_path: Path) -> None:
                                               report("varibad", 0, 0.0)])
     assert not errors and [s["n_runs"] for s in summaries] == [2, 1]
     rows = evaluation.comparison_rows(summaries, "test")
-    assert rows[0]["cfohlr (2) max"].startswith("75.0 ±")
+    # Two seeds (50%, 100%): the t-interval is far wider than 0..100; it is shown clipped.
+    assert rows[0]["cfohlr (2) max"] == "75.0 [0.0, 100.0]"
     assert rows[0]["varibad (1) max"] == "0.0"
     fig = evaluation.comparison_figure(summaries, "test", "rollout 1")
     assert [t.name for t in fig.data] == ["cfohlr (2 run(s))", "varibad (1 run(s))"]
+    bars = fig.data[0]
+    assert all(y + e <= 100 and y - m >= 0 for y, e, m in
+               zip(bars.y, bars.error_y.array, bars.error_y.arrayminus))
 
 
 # ------------------------------------------------------------------------------ training
@@ -563,6 +567,18 @@ def test_the_url_names_the_checkpoint_and_reopens_it(several: Path,
     again.run()
     no_exception(again)
     assert again.sidebar.selectbox[0].value == str((several / "experiments/smoke-a-s0").resolve())
+    # A link from before a checkpoint moved to experiments/ finds it by its unique name.
+    moved = AppTest.from_file(APP, default_timeout=180)
+    moved.query_params["checkpoint"] = "checkpoints/smoke-c-s1-old"
+    make_checkpoint(several / "experiments" / "smoke-c-s1-old")
+    try:
+        moved.run()
+        assert moved.sidebar.selectbox[0].value \
+            == str((several / "experiments/smoke-c-s1-old").resolve())
+    finally:
+        import shutil
+
+        shutil.rmtree(several / "experiments" / "smoke-c-s1-old")
 
 
 # ------------------------------------------------------------------------------ stale results

@@ -75,15 +75,24 @@ def _estimate(entry: dict[str, Any], metric: str) -> dict[str, Any]:
     return value["mean"]
 
 
-def _cell(est: dict[str, Any]) -> str:
+def _bounds(est: dict[str, Any]) -> tuple[float, float] | None:
+    """The 95% interval clipped to [0, 1] (a success rate is never below 0 or above 1; a
+    t-interval over a few seeds often is); None for a single run."""
     if est["low"] is None:
+        return None
+    return max(0.0, float(est["low"])), min(1.0, float(est["high"]))
+
+
+def _cell(est: dict[str, Any]) -> str:
+    bounds = _bounds(est)
+    if bounds is None:
         return f"{100 * est['estimate']:.1f}"
-    return f"{100 * est['estimate']:.1f} ± {100 * (est['high'] - est['low']) / 2:.1f}"
+    return f"{100 * est['estimate']:.1f} [{100 * bounds[0]:.1f}, {100 * bounds[1]:.1f}]"
 
 
 def comparison_rows(summaries_: Sequence[dict[str, Any]], split: str) -> list[dict[str, str]]:
     """Rows of the per-task table: task, then success % of rollout 1 / 2 / max per variant
-    ("mean ± half-width of the 95% interval" over seeds when a variant has several runs)."""
+    ("mean [95% interval, clipped to 0..100]" over seeds when a variant has several runs)."""
     usable = [s for s in summaries_ if split in s["splits"]]
     classes = list(dict.fromkeys(c for s in usable for c in s["splits"][split]["classes"]))
     rows = []
@@ -112,23 +121,22 @@ def comparison_figure(summaries_: Sequence[dict[str, Any]], split: str,
     fig = go.Figure()
     for s, colour in zip(usable, palette(len(usable))):
         block = s["splits"][split]
-        ys, err = [], []
+        ys, up, down = [], [], []
         for c in classes + ["mean"]:
             entry = block["mean"] if c == "mean" else block["classes"].get(c)
-            if entry is None:
-                ys.append(None)
-                err.append(0.0)
-                continue
-            est = _estimate(entry, metric)
-            ys.append(100 * est["estimate"])
-            err.append(0.0 if est["low"] is None else 100 * (est["high"] - est["low"]) / 2)
+            est = None if entry is None else _estimate(entry, metric)
+            bounds = None if est is None else _bounds(est)
+            ys.append(None if est is None else 100 * est["estimate"])
+            up.append(0.0 if bounds is None else 100 * max(0.0, bounds[1] - est["estimate"]))
+            down.append(0.0 if bounds is None else 100 * max(0.0, est["estimate"] - bounds[0]))
         fig.add_trace(go.Bar(x=xs, y=ys, name=f"{s['variant']} ({s['n_runs']} run(s))",
                              marker_color=colour,
-                             error_y={"type": "data", "array": err, "visible": any(err)}))
+                             error_y={"type": "data", "symmetric": False, "array": up,
+                                      "arrayminus": down, "visible": any(up) or any(down)}))
     bench = ", ".join(dict.fromkeys(str(s["benchmark"]) for s in usable))
     fig.update_layout(template="plotly_white", barmode="group",
                       title={"text": f"{bench} {split} tasks: success rate, {metric} "
-                                     "(mean and 95% interval over seeds)", "x": 0.01},
+                                     "(mean and 95% interval over seeds, clipped to 0..100)", "x": 0.01},
                       yaxis={"title": "success rate (%)", "range": [0, 105]},
                       margin={"l": 60, "r": 20, "t": 60, "b": 50})
     return fig

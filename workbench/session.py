@@ -117,6 +117,11 @@ def _initial_choice(listed: list[checkpoints.Entry], options: list[str]) -> str:
         for e in listed:
             if url_name(e.path) == wanted or str(e.path) == wanted:
                 return str(e.path)
+        # A link from before a checkpoint moved (checkpoints/NAME -> checkpoints/experiments/NAME)
+        # still finds it when its folder name is unique.
+        same = [e for e in listed if e.path.name == Path(wanted).name]
+        if len(same) == 1:
+            return str(same[0].path)
         st.session_state[TYPED_KEY] = wanted
         return OTHER
     previous = st.session_state.get(SELECTED_KEY)
