@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.algo.belief_diagnostics import GoalReadout, belief_metrics, gate_metrics
 from cfohlr.algo.gae import compute_gae
 from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
@@ -353,7 +354,30 @@ class Trainer:
             gates = self.agent.gate_weights(batch.instr.to(self.device))
         if gates is not None:
             row["gate_entropy"] = float(-(gates * gates.clamp_min(1e-12).log()).sum(-1).mean())
+            classes = self.benchmark.train_classes
+            with torch.no_grad():
+                by_class = self.agent.gate_weights(
+                    torch.stack([self.instr[c] for c in classes]).to(self.device)).cpu()
+            row |= gate_metrics(by_class)
+        row |= belief_metrics(s.feats, self.agent.latent_dim, H)
+        readout = self._goal_readout()
+        if readout is not None:
+            readout.add(s.feats[min(H, T - 1), :, :self.agent.latent_dim],
+                        torch.stack([self._readout_goals[t.task_id] for t in batch.tasks]))
+            row["belief/goal_readout_m"] = readout.error_m()
         return row
+
+    def _goal_readout(self) -> GoalReadout | None:
+        """The goal read-out of the belief diagnostics, for one-class benchmarks (ML1, smoke)
+        whose tasks carry Meta-World goals; built on first use."""
+        if not hasattr(self, "_readout"):
+            self._readout: GoalReadout | None = None
+            tasks = self.benchmark.train_tasks
+            if len(self.benchmark.train_classes) == 1 and all(t.task is not None for t in tasks):
+                goals = torch.from_numpy(task_goals(tasks))
+                self._readout_goals = {t.task_id: g for t, g in zip(tasks, goals, strict=True)}
+                self._readout = GoalReadout()
+        return self._readout
 
     # ---------------------------------------------------------------- loop, logging, saving
     def run(self) -> Path:
@@ -462,6 +486,11 @@ class Trainer:
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
+        readout = getattr(self, "_readout", None)
+        if readout is not None and readout.pairs:  # the goal read-out's FIFO, so resume goes on alike
+            optim["goal_readout"] = {
+                "means": torch.from_numpy(np.stack([m for m, _ in readout.pairs])),
+                "goals": torch.from_numpy(np.stack([g for _, g in readout.pairs]))}
         path = ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta, self.agent, self.obs_rms,
                             self.reward_scaler, optim, copy_in={"progress.csv": self.out / "progress.csv"},
                             resume_tensors=self.vae_buffer.state_tensors())
@@ -485,6 +514,10 @@ class Trainer:
             self.vae_opt.load_state_dict(ck.optim_state["vae"])
             torch.set_rng_state(ck.optim_state["torch_rng"].cpu())
             self.generator.set_state(ck.optim_state["generator"].cpu())
+            held = ck.optim_state.get("goal_readout")
+            if held is not None and (readout := self._goal_readout()) is not None:
+                for m, g in zip(held["means"].cpu().numpy(), held["goals"].cpu().numpy(), strict=True):
+                    readout.pairs.append((m, g))
         if ck.resume_tensors:
             self.vae_buffer.load_state_tensors(ck.resume_tensors)
         self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
