@@ -1,4 +1,8 @@
-"""Evaluation: per-task success of one or more checkpoints side by side, and evaluation runs."""
+"""Evaluation: per-task success of one or more checkpoints side by side, and evaluation runs.
+
+A run from this page is stored as its own file (CHECKPOINT/evals/...json) and never replaces
+a checkpoint's eval.json (a shipped evaluation); each checkpoint shows its eval.json unless
+another of its evaluations is chosen, and every table says which one it shows."""
 
 from pathlib import Path
 
@@ -21,7 +25,13 @@ if not chosen:
     st.info("Choose at least one checkpoint.")
     st.stop()
 
+def _file_key(path: Path) -> str:
+    return f"evaluation-file-{path}"
+
+
 with st.expander("Run an evaluation", expanded=False):
+    st.caption("Each run is stored as its own file beside the checkpoint (`evals/`); a "
+               "checkpoint's `eval.json` is never replaced (one without gets this run as it).")
     with st.form("evaluate"):
         c1, c2, c3, c4 = st.columns(4)
         split = c1.selectbox("Split", ["test", "train", "both"])
@@ -39,10 +49,13 @@ with st.expander("Run an evaluation", expanded=False):
         for path in chosen:
             try:
                 with session.progress_box(f"Evaluating {checkpoints.label(path)}") as progress:
-                    report = evaluation.run_evaluation(
+                    report, file = evaluation.run_evaluation(
                         session.load(path), split=split, goals=int(goals), seeds=seeds,
                         deterministic=not stochastic, progress=progress)
-                done.append(f"{checkpoints.label(path)} in {report['timing']['wall_time_s']:.0f} s")
+                # Show the run just made (the evaluation selector below is not drawn yet).
+                st.session_state[_file_key(path)] = str(file)
+                done.append(f"{checkpoints.label(path)} in {report['timing']['wall_time_s']:.0f} s "
+                            f"({evaluation.source_label(path, file)})")
             except (EvaluationError, TaskSelectionError) as e:
                 st.error(f"{checkpoints.label(path)}: {e}")
         if done:
@@ -52,7 +65,20 @@ with st.expander("Run an evaluation", expanded=False):
 if message := st.session_state.pop("evaluation-done", None):
     st.success(message, icon=":material/check:")
 
-evaluated = cached.reports(list(chosen))
+files: list[Path | None] = []
+with st.expander("Evaluations shown", expanded=False):
+    for path in chosen:
+        options = [str(f) for f in evaluation.evaluation_files(path)]
+        if not options:
+            files.append(None)
+            continue
+        session.keep_valid(_file_key(path), options)
+        picked = st.selectbox(
+            checkpoints.label(path), options, key=_file_key(path),
+            format_func=lambda f, path=path: f"{evaluation.source_label(path, Path(f))}: "
+                                             f"{cached.describe_evaluation(Path(f))}")
+        files.append(Path(picked))
+evaluated = cached.reports(list(chosen), files)
 for e in evaluated:
     if e.report is None:
         st.warning(f"{checkpoints.label(e.path)}: not evaluated yet. Open *Run an evaluation* "
@@ -62,6 +88,10 @@ for e in evaluated:
 reports = [e.report for e in evaluated if e.report is not None]
 if not reports:
     st.stop()
+st.caption("Shown: " + "; ".join(
+    f"**{checkpoints.label(e.path)}** from `{evaluation.source_label(e.path, e.file)}` "
+    f"({checkpoints.describe_evaluation(e.report)})" for e in evaluated
+    if e.report is not None and e.file is not None))
 
 summaries, errors = evaluation.summaries(reports)
 for err in errors:

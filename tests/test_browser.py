@@ -2,9 +2,10 @@
 by playwright with Debian's chromium (headless). Every page opens; three picks in the sidebar
 each stick; an edited instruction changes the gate chart; the replay's viser canvas connects and
 the page survives changing split, steps and checkpoint after a recording is shown; a replay link
-reopens its frame. Throughout, the page may ask nothing of a host beyond the loopback and the
-console may show no error. Screenshots: one per page in docs/img/ (docs/workbench.md and the
-README show them), the others in tests/artifacts/."""
+reopens its frame; an evaluation from the page leaves eval.json byte-identical. Throughout, the
+page may ask nothing of a host beyond the loopback and the console may show no error.
+Screenshots: one per page in docs/img/ (docs/workbench.md and the README show them), the others
+in tests/artifacts/."""
 
 from __future__ import annotations
 
@@ -441,14 +442,30 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
     page.keyboard.press("Escape")
 
 
-def test_evaluation_run_fills_the_table_and_bars(page: sync_api.Page, server: str) -> None:
-    _open(page, server, "evaluation")
-    page.locator("[data-testid='stExpander'] summary").filter(has_text="Run an evaluation").click()
-    page.get_by_label("Goals per class").fill("2")
+def _evaluate(page: sync_api.Page, goals: int) -> None:
+    page.get_by_label("Goals per class").fill(str(goals))
     page.get_by_role("button", name="Evaluate 1 checkpoint(s)").click()
+    # The caption naming the evaluation shown changes to this run's once it is done.
+    label = f"{goals} goal{'' if goals == 1 else 's'} per class"
+    page.locator("[data-testid='stCaptionContainer']").filter(has_text="Shown:").filter(
+        has_text=label).first.wait_for(timeout=180_000)
     page.locator("[data-testid='stDataFrame']").first.wait_for()
     page.locator(".js-plotly-plot").first.wait_for()
-    _charts_drawn(page)
+    _settled(page)
+
+
+def test_evaluation_run_fills_the_table_and_bars(page: sync_api.Page, server: str,
+                                                 roots: Path) -> None:
+    _open(page, server, "overview")
+    _pick(page, "smoke-c-s1")
+    _go(page, "evaluation")
+    page.locator("[data-testid='stExpander'] summary").filter(has_text="Run an evaluation").click()
+    _evaluate(page, 2)  # the first: it becomes the checkpoint's eval.json
+    own = roots / "checkpoints" / "smoke-c-s1" / "eval.json"
+    before = own.read_bytes()
+    _evaluate(page, 1)  # another: its own file, eval.json untouched
+    assert own.read_bytes() == before
+    assert len(list(own.parent.glob("evals/*.json"))) == 2
     _no_exception(page)
     _shot(page, "evaluation_done")
     page.get_by_role("heading", name="Evaluation").first.scroll_into_view_if_needed()

@@ -678,3 +678,30 @@ def test_a_replay_link_reopens_task_instance_and_frame(with_checkpoint: Path) ->
     assert link.selectbox(key="task").value == "reach-v3"
     assert link.number_input(key="instance").value == 1
     assert scene_of(link).frame == 50 and frame_slider(link).value == 50
+
+
+def test_an_evaluation_from_the_page_never_replaces_eval_json(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch
+                                                              ) -> None:
+    shipped = tmp_path / "checkpoints"
+    folder = make_checkpoint(shipped / "smoke-cfohlr-s0")
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(shipped))
+    at = app("evaluation")
+    at.number_input[0].set_value(2)
+    at.button[0].click().run()  # none yet: this run becomes eval.json too
+    no_exception(at)
+    own = (folder / "eval.json").read_bytes()
+    assert len(list((folder / "evals").glob("*.json"))) == 1
+    at.number_input[0].set_value(1)
+    at.button[0].click().run()
+    no_exception(at)
+    assert (folder / "eval.json").read_bytes() == own  # byte-identical
+    runs = sorted((folder / "evals").glob("*.json"))
+    assert len(runs) == 2 and any("-1g-" in f.name for f in runs)
+    # The page shows the run just made, and says which evaluation each table comes from.
+    shown = " ".join(c.value for c in at.caption if c.value.startswith("Shown:"))
+    assert "evals/" in shown and "1 goal per class x 1 seed, mean action" in shown
+    picker = next(s for s in at.selectbox if s.label.endswith("smoke-cfohlr-s0"))
+    assert [Path(o.split(":")[0]).name for o in picker.options][0] == "eval.json"
+    # The card names its numbers' evaluation.
+    assert "eval.json: test, 2 goals per class" in " ".join(m.value for m in at.sidebar.markdown)

@@ -237,15 +237,41 @@ def recording_summary(rec: Recording) -> dict[str, Any]:
 
 
 @st.cache_data(max_entries=64, show_spinner=False)
-def _reports(paths: tuple[str, ...], stamps: tuple[float, ...]) -> list[evaluation.Evaluated]:
-    return evaluation.read_reports([Path(p) for p in paths])
+def _reports(paths: tuple[str, ...], files: tuple[str, ...], stamps: tuple[float, ...]
+             ) -> list[evaluation.Evaluated]:
+    return evaluation.read_reports([Path(p) for p in paths],
+                                   [Path(f) if f else None for f in files])
 
 
-def reports(folders: list[Path]) -> list[evaluation.Evaluated]:
-    """eval.json of each checkpoint (re-read when one is rewritten)."""
-    stamps = tuple((f / "eval.json").stat().st_mtime if (f / "eval.json").exists() else 0.0
-                   for f in folders)
-    return _reports(tuple(str(f) for f in folders), stamps)
+def _mtime(file: Path) -> float:
+    try:
+        return file.stat().st_mtime
+    except OSError:
+        return 0.0
+
+
+def reports(folders: list[Path], files: list[Path | None] | None = None
+            ) -> list[evaluation.Evaluated]:
+    """Each checkpoint's evaluation: files[i], else its eval.json (re-read when rewritten)."""
+    files = files if files is not None else [None] * len(folders)
+    actual = [f if f is not None else Path(d) / "eval.json" for d, f in zip(folders, files)]
+    return _reports(tuple(str(f) for f in folders), tuple(str(f) if f else "" for f in files),
+                    tuple(_mtime(f) for f in actual))
+
+
+@st.cache_data(max_entries=256, show_spinner=False)
+def _describe(file: str, mtime: float) -> str:
+    from cfohlr.evaluate import EvaluationError, read_eval
+
+    try:
+        return checkpoints.describe_evaluation(read_eval(file))
+    except EvaluationError as e:
+        return f"unreadable ({e})"
+
+
+def describe_evaluation(file: Path) -> str:
+    """checkpoints.describe_evaluation of an evaluation file (cached by its mtime)."""
+    return _describe(str(file), _mtime(file))
 
 
 def fmt_score(v: float | None) -> str:

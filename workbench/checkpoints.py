@@ -211,6 +211,18 @@ def run_folder(path: Path) -> Path:
     return path
 
 
+def describe_evaluation(report: dict[str, Any]) -> str:
+    """Which evaluation numbers come from: "test+train, 50 goals per class x 1 seed, mean
+    action, 250 episodes"."""
+    s = report.get("settings", {})
+    seeds = len(s.get("seeds", []))
+    episodes = len(report.get("episodes", []))
+    goals = s.get("goals")
+    return (f"{'+'.join(s.get('splits', []))}, {goals} goal{'' if goals == 1 else 's'} per "
+            f"class x {seeds} seed{'' if seeds == 1 else 's'}, {s.get('policy', '?')}"
+            + (f", {episodes:,} episode{'' if episodes == 1 else 's'}" if episodes else ""))
+
+
 @dataclass
 class Card:
     """What the sidebar shows about a checkpoint."""
@@ -224,6 +236,8 @@ class Card:
     evaluation: dict[str, Any] | None = None
     """Per split: mean success of rollout 1, 2, ... and max (fractions), from eval.json."""
     notes: list[str] = field(default_factory=list)
+    evaluated_on: str | None = None
+    """What eval.json's numbers come from (describe_evaluation)."""
 
     def rows(self) -> list[tuple[str, str]]:
         """(field, value) pairs for display."""
@@ -236,6 +250,8 @@ class Card:
         for split, score in (self.evaluation or {}).items():
             rolls = " / ".join(f"{100 * v:.0f}" for v in score["success"])
             out.append((f"{split} success %", f"{rolls} (max {100 * score['success_max']:.0f})"))
+        if self.evaluated_on:
+            out.append(("evaluated", f"eval.json: {self.evaluated_on}"))
         return out
 
 
@@ -255,6 +271,7 @@ def card(path: str | Path) -> Card:
             out.notes.append(str(e))
         else:
             out.evaluation = {s: b["mean"] for s, b in report["splits"].items()}
+            out.evaluated_on = describe_evaluation(report)
             if is_stale(report, meta):
                 out.notes.append(f"eval.json is from {report['checkpoint']['env_steps']:,} env "
                                  "steps, older than these weights: re-run the evaluation")

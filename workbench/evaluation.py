@@ -7,6 +7,7 @@ varibad, the paper's Figure 4) needs a table and a grouped bar chart across summ
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,14 +18,20 @@ import plotly.graph_objects as go
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis.figures import palette
 from cfohlr.evaluate import (
+    EVAL_FILE,
     EvaluationError,
     aggregate,
     evaluate_checkpoint,
     group_reports,
     is_stale,
     read_eval,
+    write_eval,
 )
+from workbench.checkpoints import run_folder
 from workbench.progress import Progress, counting
+
+EVALS_DIR = "evals"
+"""Beside a checkpoint: every evaluation run from the page, one file each."""
 
 METRICS = {"rollout 1": ("success", 0), "rollout 2": ("success", 1), "max": ("success_max", None)}
 """Bar-chart metrics: rollout 1 is zero-shot, max is success in either rollout."""
@@ -32,29 +39,35 @@ METRICS = {"rollout 1": ("success", 0), "rollout 2": ("success", 1), "max": ("su
 
 @dataclass
 class Evaluated:
-    """A checkpoint and its eval.json, if any."""
+    """A checkpoint and one of its evaluations (eval.json by default), if any."""
 
     path: Path
     report: dict[str, Any] | None
     note: str | None = None
+    file: Path | None = None
+    """The evaluation file the report was read from."""
 
 
-def read_reports(paths: Sequence[Path]) -> list[Evaluated]:
-    """eval.json of each checkpoint; a missing, unreadable or stale one gets a note."""
+def read_reports(paths: Sequence[Path], files: Sequence[Path | None] | None = None
+                 ) -> list[Evaluated]:
+    """Each checkpoint's evaluation (files[i], else its eval.json); a missing, unreadable or
+    stale one gets a note."""
     out = []
-    for p in paths:
+    for i, p in enumerate(paths):
+        file = files[i] if files is not None and files[i] is not None else None
         try:
-            report = read_eval(p)
+            report = read_eval(file if file is not None else p)
         except EvaluationError as e:
             out.append(Evaluated(p, None, str(e)))
             continue
         note = None
         try:
             if is_stale(report, ckpt_io.read_meta(p)):
-                note = "eval.json is older than the weights: re-run the evaluation"
+                note = "this evaluation is older than the weights: re-run it"
         except ckpt_io.CheckpointError as e:
             note = str(e)
-        out.append(Evaluated(p, report, note))
+        out.append(Evaluated(p, report, note,
+                             file if file is not None else ckpt_io.resolve(p) / EVAL_FILE))
     return out
 
 
@@ -135,8 +148,8 @@ def comparison_figure(summaries_: Sequence[dict[str, Any]], split: str,
                                       "arrayminus": down, "visible": any(up) or any(down)}))
     bench = ", ".join(dict.fromkeys(str(s["benchmark"]) for s in usable))
     fig.update_layout(template="plotly_white", barmode="group",
-                      title={"text": f"{bench} {split} tasks: success rate, {metric} "
-                                     "(mean and 95% interval over seeds, clipped to 0..100)", "x": 0.01},
+                      title={"text": f"{bench} {split} tasks: success rate, {metric} (mean and "
+                                     "95% interval over seeds, clipped to 0..100)", "x": 0.01},
                       yaxis={"title": "success rate (%)", "range": [0, 105]},
                       margin={"l": 60, "r": 20, "t": 60, "b": 50})
     return fig
@@ -156,10 +169,60 @@ def total_steps(ck: ckpt_io.Checkpoint, split: str, goals: int, n_seeds: int,
 
 def run_evaluation(ck: ckpt_io.Checkpoint, *, split: str, goals: int, seeds: Sequence[int],
                    deterministic: bool = True, horizon: int | None = None,
-                   progress: Progress | None = None) -> dict[str, Any]:
-    """evaluate_checkpoint (eval.json written into the checkpoint) with a progress callback."""
+                   progress: Progress | None = None) -> tuple[dict[str, Any], Path]:
+    """evaluate_checkpoint with a progress callback; the report is stored as its own file (see
+    store), never over an existing eval.json. Returns the report and its file."""
     total = total_steps(ck, split, goals, len(seeds), horizon)
-    return evaluate_checkpoint(counting(ck, total, progress), split=split, goals=goals,
-                               seeds=list(seeds), deterministic=deterministic, horizon=horizon,
-                               progress=False, write=True,
-                               command="workbench Evaluation page")
+    report = evaluate_checkpoint(counting(ck, total, progress), split=split, goals=goals,
+                                 seeds=list(seeds), deterministic=deterministic, horizon=horizon,
+                                 progress=False, write=False,
+                                 command="workbench Evaluation page")
+    return report, store(Path(ck.path), report)
+
+
+# ------------------------------------------------------------------------------ stored runs
+
+
+def evals_dir(folder: Path) -> Path:
+    """Where the page keeps its evaluations: RUN/evals/ for runs/NAME/checkpoint (a trainer's
+    next save replaces the checkpoint folder), else CHECKPOINT/evals/."""
+    return run_folder(Path(folder)) / EVALS_DIR
+
+
+def store(folder: Path, report: dict[str, Any]) -> Path:
+    """Write an evaluation run as evals/<splits>-<goals>g-<seeds>s-<policy>-<time>.json. The
+    checkpoint's eval.json (a shipped evaluation, or the CLI's) is never replaced; a checkpoint
+    without one gets this run as its eval.json too, so its card shows scores."""
+    s = report["settings"]
+    policy = "mean" if s.get("deterministic", True) else "sampled"
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = evals_dir(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    name = f"{'+'.join(s['splits'])}-{s['goals']}g-{len(s['seeds'])}s-{policy}-{stamp}"
+    file = out / f"{name}.json"
+    n = 1
+    while file.exists():  # two runs within a second
+        n += 1
+        file = out / f"{name}-{n}.json"
+    write_eval(file, report)
+    own = ckpt_io.resolve(folder) / EVAL_FILE
+    if not own.exists():
+        write_eval(own, report)
+    return file
+
+
+def evaluation_files(folder: Path) -> list[Path]:
+    """The checkpoint's evaluations: its eval.json first (the default), then the page's runs,
+    newest first."""
+    own = ckpt_io.resolve(folder) / EVAL_FILE
+    runs = sorted(evals_dir(folder).glob("*.json"), key=lambda f: f.stat().st_mtime,
+                  reverse=True) if evals_dir(folder).is_dir() else []
+    return ([own] if own.exists() else []) + runs
+
+
+def source_label(folder: Path, file: Path) -> str:
+    """eval.json, or evals/NAME.json, for a table's caption and the picker of evaluations."""
+    try:
+        return file.relative_to(run_folder(Path(folder))).as_posix()
+    except ValueError:
+        return file.name
