@@ -2,7 +2,7 @@
 
 import streamlit as st
 
-from workbench import cached, session
+from workbench import cached, checkpoints, session
 from workbench.exports import chart, stem, table
 from workbench.navigation import PAGES, page
 
@@ -28,7 +28,22 @@ card = session.card(folder)
 st.header(f"{card.variant} on {card.benchmark}")
 left, right = st.columns([3, 2])
 with left:
-    fig = cached.learning_curves(folder)
+    found = checkpoints.find_checkpoints()
+    siblings = cached.same_variant(folder, found)
+    c1, c2 = st.columns([2, 1])
+    smooth = c1.slider("Smoothing (moving average, iterations)", 1, 50, 1, key="curves-smooth")
+    x_axis = c2.segmented_control(
+        "x axis", ["env_steps", "wall_time_s"], default="env_steps", key="curves-x",
+        format_func=lambda v: {"env_steps": "env steps", "wall_time_s": "wall time (s)"}[v],
+        disabled=not cached.has_wall_time(folder)) or "env_steps"
+    if not cached.has_wall_time(folder):
+        x_axis = "env_steps"
+    others = st.multiselect(
+        "Overlay", [p for p in found if p != folder], key=f"curves-overlay-{folder}",
+        default=siblings, format_func=lambda p: checkpoints.entry(p).title,
+        help="Other runs drawn on the same axes (dashed); starts with this variant's other "
+             "seeds")
+    fig = cached.learning_curves(folder, smooth, others, x_axis)
     if fig is None:
         st.info("This checkpoint has no progress.csv rows (it was not trained by `cfohlr train`, "
                 "or its first iteration is still running).")

@@ -705,3 +705,25 @@ def test_an_evaluation_from_the_page_never_replaces_eval_json(tmp_path: Path,
     assert [Path(o.split(":")[0]).name for o in picker.options][0] == "eval.json"
     # The card names its numbers' evaluation.
     assert "eval.json: test, 2 goals per class" in " ".join(m.value for m in at.sidebar.markdown)
+
+
+# ------------------------------------------------------------------------------ learning curves
+
+
+def test_curves_overlay_the_other_seeds_smooth_and_share_the_hover(
+        several: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(several))
+    at = app()
+    at.sidebar.selectbox[0].select(str((several / "smoke-a-s0").resolve())).run()
+    no_exception(at)
+    overlay = next(m for m in at.multiselect if m.label == "Overlay")
+    # The variant's other seeds in its group, not the experiments/ run of the same name.
+    assert sorted(Path(p).name for p in overlay.value) == ["smoke-b-s0", "smoke-c-s1"]
+    curves = charts(at)[0]
+    names = {t["name"].split(":")[0] for t in curves["data"]}
+    assert names == {"checkpoints/smoke-a-s0", "checkpoints/smoke-b-s0",
+                     "checkpoints/smoke-c-s1"}
+    assert curves["layout"]["hovermode"] == "x unified"
+    assert len(values(curves["data"][0]["y"])) == 2
+    at.slider(key="curves-smooth").set_value(2).run()
+    assert len(values(charts(at)[0]["data"][0]["y"])) == 1  # a 2-iteration moving average

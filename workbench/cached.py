@@ -27,21 +27,70 @@ from workbench.progress import Progress, counting
 # ------------------------------------------------------------------------------ learning curves
 
 
-@st.cache_data(max_entries=32, show_spinner=False)
-def _curves(path: str, mtime: float, smooth: int, label: str) -> go.Figure:
-    return figures.learning_curves_figure({label: read_progress(path)}, smooth=smooth)
-
-
-def learning_curves(folder: Path, smooth: int = 1) -> go.Figure | None:
-    """Learning curves of a run or checkpoint folder; None when it has no progress rows yet."""
+def progress_file(folder: Path) -> Path | None:
+    """The progress.csv of a run or checkpoint folder (a run's live one first)."""
     run = checkpoints.run_folder(folder)
-    file = next((f for f in (run / "progress.csv", folder / "progress.csv") if f.exists()), None)
-    if file is None:
-        return None
+    return next((f for f in (run / "progress.csv", folder / "progress.csv") if f.exists()), None)
+
+
+@st.cache_data(max_entries=64, show_spinner=False)
+def _progress(path: str, mtime: float) -> dict[str, np.ndarray] | None:
     try:
-        return _curves(str(file), file.stat().st_mtime, smooth, checkpoints.label(folder))
+        return read_progress(path)
     except ValueError:  # a header and no rows yet
         return None
+
+
+@st.cache_resource(max_entries=32, show_spinner=False)
+def _curves(files: tuple[tuple[str, str, float], ...], smooth: int, x: str) -> go.Figure | None:
+    runs = {label: cols for label, path, mtime in files
+            if (cols := _progress(path, mtime)) is not None and x in cols}
+    if not runs:
+        return None
+    fig = figures.learning_curves_figure(runs, smooth=smooth, x=x)
+    # One hover box for every line at the pointer's x, as TensorBoard and W&B show it.
+    fig.update_layout(hovermode="x unified")
+    return fig
+
+
+def learning_curves(folder: Path, smooth: int = 1, others: list[Path] | tuple = (),
+                    x: str = "env_steps") -> go.Figure | None:
+    """Learning curves of a run or checkpoint folder, with `others` overlaid (one dash style
+    per run); smooth: moving average over that many iterations; x: env_steps or wall_time_s.
+    None when none has progress rows (with that x column) yet. Shared, not copied."""
+    files = []
+    for f in [folder, *[o for o in others if o != folder]]:
+        file = progress_file(f)
+        if file is not None:
+            files.append((checkpoints.label(f), str(file), file.stat().st_mtime))
+    return _curves(tuple(files), int(smooth), x) if files else None
+
+
+def has_wall_time(folder: Path) -> bool:
+    """Whether the folder's progress.csv has the wall_time_s column (older or hand-made ones
+    may not)."""
+    file = progress_file(folder)
+    cols = None if file is None else _progress(str(file), file.stat().st_mtime)
+    return cols is not None and "wall_time_s" in cols
+
+
+def same_variant(folder: Path, found: list[Path]) -> list[Path]:
+    """The other checkpoints of the folder's variant in its picker group (benchmark, or
+    experiments): its other seeds."""
+    from cfohlr import checkpoint as ckpt_io
+
+    def key(p: Path) -> tuple[str, str]:
+        return session.card(p).variant, checkpoints.entry(p).group
+
+    mine = key(folder)
+    out = []
+    for p in found:
+        try:
+            if p != folder and key(p) == mine:
+                out.append(p)
+        except ckpt_io.CheckpointError:  # an unreadable folder is simply not a sibling
+            continue
+    return out
 
 
 # ------------------------------------------------------------------------------ latents
