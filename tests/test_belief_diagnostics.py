@@ -51,3 +51,20 @@ def test_gate_metrics_by_hand() -> None:
     assert m["gate/tv_mean"] == pytest.approx(2.0 / 3)
     assert (m["gate/usage0"], m["gate/usage1"]) == (pytest.approx(0.5), pytest.approx(0.5))
     assert "gate/tv_mean" not in gate_metrics(alpha[:1])
+
+
+def test_diagnostics_figures_show_the_logged_columns_and_nothing_for_old_runs() -> None:
+    from cfohlr.analysis.figures import diagnostics_figure
+
+    steps = np.arange(1, 4) * 1000.0
+    progress = {"env_steps": steps, "belief/posterior_std": np.ones(3),
+                "belief/mean_spread": np.ones(3), "belief/kl_dim0": np.ones(3),
+                "belief/kl_dim1": np.ones(3), "gate/entropy_mean": np.ones(3),
+                "gate/usage0": np.ones(3), "gate/usage1": np.ones(3)}
+    belief = diagnostics_figure(progress, "belief")
+    names = {t.name for t in belief.data}
+    assert {"run: belief/posterior_std", "run: belief/kl_dim1"} <= names
+    gate = diagnostics_figure(progress, "gate")
+    assert {t.name for t in gate.data} == {"run: gate/entropy_mean", "run: gate/usage0",
+                                           "run: gate/usage1"}
+    assert diagnostics_figure({"env_steps": steps, "success_r1": np.ones(3)}, "gate") is None

@@ -80,6 +80,33 @@ def learning_curves_figure(runs: Mapping[str, Mapping[str, np.ndarray]],
     return _layout(fig, "Learning curves", height=300 + 250 * len(panels))
 
 
+DIAGNOSTICS = {
+    "belief": ("What the belief holds over training (end of rollout 1)",
+               (("belief/posterior_std", "belief/mean_spread"), ("belief/goal_readout_m",)),
+               "belief/kl_dim"),
+    "gate": ("Expert gates over training (train classes' instructions)",
+             (("gate/entropy_mean",), ("gate/tv_mean",)), "gate/usage"),
+}
+"""kind -> (title, fixed panels, prefix of the per-dimension / per-expert panel)."""
+
+
+def diagnostics_figure(progress: Mapping[str, np.ndarray], kind: str, smooth: int = 1
+                       ) -> go.Figure | None:
+    """The per-iteration belief or gate diagnostics of a run (cfohlr.algo.belief_diagnostics)
+    against env steps: progress {column: (rows,)}, kind "belief" or "gate". None when the run
+    logged none of them (checkpoints trained before they existed)."""
+    title, fixed, prefix = DIAGNOSTICS[kind]
+    panels = [[c for c in group if c in progress] for group in fixed]
+    per = sorted((c for c in progress if c.startswith(prefix)),
+                 key=lambda c: int(c[len(prefix):]) if c[len(prefix):].isdigit() else 0)
+    panels = [p for p in [*panels, per] if p]
+    if not panels:
+        return None
+    fig = learning_curves_figure({"run": progress}, panels=panels, smooth=smooth)
+    fig.update_layout(title=title)
+    return fig
+
+
 # --------------------------------------------------------------------------------------------
 # Evaluation
 
