@@ -30,11 +30,11 @@ left, right = st.columns([3, 2])
 with left:
     found = checkpoints.find_checkpoints()
     siblings = cached.same_variant(folder, found)
-    c1, c2 = st.columns([2, 1])
+    c1, c2 = st.columns([3, 2])
     smooth = c1.slider("Smoothing (moving average, iterations)", 1, 50, 1, key="curves-smooth")
     x_axis = c2.segmented_control(
         "x axis", ["env_steps", "wall_time_s"], default="env_steps", key="curves-x",
-        format_func=lambda v: {"env_steps": "env steps", "wall_time_s": "wall time (s)"}[v],
+        format_func=lambda v: {"env_steps": "env steps", "wall_time_s": "wall time"}[v],
         disabled=not cached.has_wall_time(folder)) or "env_steps"
     if not cached.has_wall_time(folder):
         x_axis = "env_steps"
