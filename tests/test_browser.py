@@ -4,8 +4,8 @@ each stick; an edited instruction changes the gate chart; the replay's viser can
 the page survives changing split, steps and checkpoint after a recording is shown; a replay link
 reopens its frame; an evaluation from the page leaves eval.json byte-identical. Throughout, the
 page may ask nothing of a host beyond the loopback and the console may show no error.
-Screenshots: one per page in docs/img/ (docs/workbench.md and the README show them), the others
-in tests/artifacts/."""
+Screenshots: one per page in docs/img/ when CFOHLR_DOC_SCREENSHOTS=1 (docs/workbench.md and the
+README show them; else in tests/artifacts/docs-img/), the others in tests/artifacts/."""
 
 from __future__ import annotations
 
@@ -27,7 +27,10 @@ import torch
 CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "tests" / "artifacts"
-DOC_IMAGES = ROOT / "docs" / "img"
+# The docs' screenshots are rewritten only when asked (CFOHLR_DOC_SCREENSHOTS=1), so that a test
+# run leaves the tracked PNGs alone; otherwise they go with the other artifacts.
+DOC_IMAGES = (ROOT / "docs" / "img" if os.environ.get("CFOHLR_DOC_SCREENSHOTS") == "1"
+              else ARTIFACTS / "docs-img")
 MAX_DOC_IMAGE = 300_000
 """Bytes: docs/img/ PNGs are kept small (a 256-colour palette)."""
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
