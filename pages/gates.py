@@ -17,6 +17,13 @@ except gates.GateUnavailableError as e:
     st.stop()
 
 chart(cached.gate_heatmap(folder), stem(folder, "gates", "heatmap"), key="gates-heatmap")
+gate_fig = cached.diagnostics(folder, "gate")
+with st.expander("Gates over training"):
+    if gate_fig is None:
+        st.caption("This checkpoint's progress.csv predates the gate diagnostics (entropy over "
+                   "classes, pairwise total variation, expert usage).")
+    else:
+        chart(gate_fig, stem(folder, "gates", "diagnostics"), key="gates-diagnostics")
 
 st.header("Edit an instruction")
 c1, c2 = st.columns([1, 2])

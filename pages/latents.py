@@ -13,6 +13,17 @@ st.caption("z_t is the posterior mean of the task encoder after t transitions of
            "centroids; the local view shows one category by instance. Separation is the "
            "silhouette score on z itself, not on the 2-D picture.")
 
+with st.expander("What the belief held during training"):
+    belief_fig = cached.diagnostics(folder, "belief")
+    if belief_fig is None:
+        st.caption("This checkpoint's progress.csv predates the belief diagnostics (posterior "
+                   "std, spread of posterior means across tasks, KL per dimension, goal read-out).")
+    else:
+        st.caption("At the end of rollout 1 of every training iteration: posterior std against the "
+                   "spread of posterior means across the iteration's tasks, the held-out-goal "
+                   "read-out error (m, one-class benchmarks) and the KL of each latent dimension.")
+        chart(belief_fig, stem(folder, "latents", "belief", "diagnostics"), key="latents-belief")
+
 REQUEST_KEY = f"latents-request-{folder}"
 with st.form("latent-request"):
     c1, c2, c3, c4 = st.columns(4)

@@ -727,3 +727,27 @@ def test_curves_overlay_the_other_seeds_smooth_and_share_the_hover(
     assert len(values(curves["data"][0]["y"])) == 2
     at.slider(key="curves-smooth").set_value(2).run()
     assert len(values(charts(at)[0]["data"][0]["y"])) == 1  # a 2-iteration moving average
+
+
+def test_latent_and_gate_pages_show_the_diagnostics_of_training(monkeypatch: pytest.MonkeyPatch,
+                                                               tmp_path: Path) -> None:
+    """A run whose progress.csv has the belief and gate diagnostics gets their curves on the
+    Latent space and Expert gates pages; one without them gets a caption saying so."""
+    folder = make_checkpoint(tmp_path / "checkpoints" / "smoke-cfohlr-s0")
+    cols = ["iteration", "env_steps", "success_r1", "success_r2", "belief/posterior_std",
+            "belief/mean_spread", "belief/kl_dim0", "gate/entropy_mean", "gate/usage0"]
+    with open(folder / "progress.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for i in (1, 2, 3):
+            w.writerow([i, 320 * i, 0.0, 0.1, 0.9, 0.2, 0.05 * i, 0.69, 0.5])
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(tmp_path / "checkpoints"))
+    monkeypatch.setenv(checkpoints.RUNS_ENV, str(tmp_path / "runs"))
+    for page, column in (("latents", "belief/posterior_std"), ("gates", "gate/entropy_mean")):
+        at = app(page)
+        no_exception(at)
+        names = {t.get("name") for c in charts(at) for t in c["data"]}
+        assert f"run: {column}" in names, (page, names)
+    (folder / "progress.csv").write_text("iteration,env_steps,success_r1\n1,320,0.0\n")
+    at = app("gates")
+    assert any("predates the gate diagnostics" in c.value for c in at.caption)

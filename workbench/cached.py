@@ -66,6 +66,19 @@ def learning_curves(folder: Path, smooth: int = 1, others: list[Path] | tuple = 
     return _curves(tuple(files), int(smooth), x) if files else None
 
 
+@st.cache_resource(max_entries=32, show_spinner=False)
+def _diagnostics(path: str, mtime: float, kind: str) -> go.Figure | None:
+    cols = _progress(path, mtime)
+    return None if cols is None else figures.diagnostics_figure(cols, kind)
+
+
+def diagnostics(folder: Path, kind: str) -> go.Figure | None:
+    """The run's belief ("belief") or gate ("gate") diagnostics over training
+    (figures.diagnostics_figure); None without progress rows or without those columns."""
+    file = progress_file(folder)
+    return None if file is None else _diagnostics(str(file), file.stat().st_mtime, kind)
+
+
 def has_wall_time(folder: Path) -> bool:
     """Whether the folder's progress.csv has the wall_time_s column (older or hand-made ones
     may not)."""
