@@ -124,3 +124,13 @@ for bench in dict.fromkeys(s["benchmark"] for s in summaries):
             chart(figures.eval_figure(s, split_shown),
                   stem(None, who, "success", bench, s["variant"], split_shown),
                   key=f"eval-{bench}-{s['variant']}")
+
+ablated = [(e, e.report["instructions"]) for e in evaluated
+           if e.report is not None and e.report.get("instructions")]
+if ablated:
+    st.subheader("Does the instruction matter?")
+    st.caption("The same episodes with other instructions for the expert gate "
+               "(`cfohlr evaluate --instructions shuffled constant`): mean success over classes.")
+    table(evaluation.instruction_rows(ablated, split_shown),
+          stem(None, who, "instructions", split_shown), key="eval-instructions", dataframe=True,
+          index=False)

@@ -751,3 +751,22 @@ def test_latent_and_gate_pages_show_the_diagnostics_of_training(monkeypatch: pyt
     (folder / "progress.csv").write_text("iteration,env_steps,success_r1\n1,320,0.0\n")
     at = app("gates")
     assert any("predates the gate diagnostics" in c.value for c in at.caption)
+
+
+def test_evaluation_page_shows_instruction_ablations(monkeypatch: pytest.MonkeyPatch,
+                                                     tmp_path: Path) -> None:
+    """An eval.json with "instructions" (cfohlr evaluate --instructions) gets a table of own vs
+    shuffled / constant instructions on the Evaluation page."""
+    from cfohlr.evaluate import evaluate_checkpoint
+
+    folder = make_checkpoint(tmp_path / "checkpoints" / "smoke-cfohlr-s0")
+    evaluate_checkpoint(folder, split="test", goals=1, horizon=5, progress=False, write=True,
+                        instructions=["constant"])
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(tmp_path / "checkpoints"))
+    monkeypatch.setenv(checkpoints.RUNS_ENV, str(tmp_path / "runs"))
+    at = app("evaluation")
+    no_exception(at)
+    assert any(s.value == "Does the instruction matter?" for s in at.subheader)
+    frames = [d.value for d in at.dataframe]
+    modes = next(f["instructions"].tolist() for f in frames if "instructions" in f.columns)
+    assert modes == ["own", "constant"]

@@ -27,7 +27,7 @@ from cfohlr.evaluate import (
     read_eval,
     write_eval,
 )
-from workbench.checkpoints import run_folder
+from workbench.checkpoints import label, run_folder
 from workbench.progress import Progress, counting
 
 EVALS_DIR = "evals"
@@ -120,6 +120,25 @@ def comparison_rows(summaries_: Sequence[dict[str, Any]], split: str) -> list[di
                     continue
                 row[col] = "" if entry is None else _cell(_estimate(entry, metric))
         rows.append(row)
+    return rows
+
+
+def instruction_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str
+                     ) -> list[dict[str, str]]:
+    """Rows of the instruction table: per checkpoint and instructions (own, then the ablations of
+    its eval.json's "instructions"), mean success % over classes per rollout and max."""
+    rows = []
+    for e, ablations in ablated:
+        blocks = [("own", e.report["splits"].get(split)),
+                  *((mode, a["splits"].get(split)) for mode, a in ablations.items())]
+        for mode, block in blocks:
+            if block is None:
+                continue
+            mean = block["mean"]
+            row = {"checkpoint": label(e.path), "instructions": mode}
+            row |= {f"success r{k + 1} %": f"{100 * v:.1f}" for k, v in enumerate(mean["success"])}
+            row["success max %"] = f"{100 * mean['success_max']:.1f}"
+            rows.append(row)
     return rows
 
 
