@@ -174,13 +174,22 @@ class SentenceEncoder:
 
     @torch.no_grad()
     def _embed(self, texts: list[str]) -> Tensor:
-        batch = self._tokenizer(texts, padding=True, truncation=True, max_length=self.max_length,
-                                return_tensors="pt").to(self.device)
-        hidden = self._model(**batch).last_hidden_state                 # (N, S, D)
-        mask = batch["attention_mask"].unsqueeze(-1).to(hidden.dtype)   # (N, S, 1)
-        pooled = (hidden * mask).sum(1) / mask.sum(1).clamp_min(1e-9)
+        # One text at a time on one thread: a text's embedding is then the same bits whatever
+        # else is embedded with it (padding) and however many threads the caller runs, so a
+        # run's gate inputs, hence its numbers, do not depend on what the process did before.
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            rows = []
+            for text in texts:
+                batch = self._tokenizer([text], truncation=True, max_length=self.max_length,
+                                        return_tensors="pt").to(self.device)
+                hidden = self._model(**batch).last_hidden_state             # (1, S, D)
+                rows.append(hidden.mean(1))                                  # no padding to mask
+        finally:
+            torch.set_num_threads(before)
         # Cache on the CPU in float32; encode() moves the stacked rows to the device.
-        return torch.nn.functional.normalize(pooled.float(), dim=-1).cpu()
+        return torch.nn.functional.normalize(torch.cat(rows).float(), dim=-1).cpu()
 
 
 @functools.lru_cache(maxsize=4)
@@ -191,7 +200,7 @@ def shared_encoder(name_or_path: str = DEFAULT_SENTENCE_ENCODER, device: str = "
 
 
 def embed_instructions(cfg: Config, instructions: Mapping[str, str]
-                       .instructions) -> tuple[dict[str, Tensor], int]:
+                       ) -> tuple[dict[str, Tensor], int]:
     """Sentence embedding (D,) of each category's instruction ({category: text}, e.g.
     Benchmark.instructions), and D; D = 0 and empty embeddings when the variant has no language
     gate, so no sentence encoder is loaded."""
