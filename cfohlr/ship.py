@@ -167,6 +167,23 @@ def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
     return benchmark_label(to_dict(ck.cfg), ck.meta)
 
 
+def objective_text(cfg: Any) -> str:
+    """What the task encoder was trained on, in words, from a Config (the card's row)."""
+    v = cfg.vae
+    rec = ("summed over the decoded transitions (VariBAD's convention)" if v.reconstruction == "sum"
+           else "averaged over the decoded transitions (the first reduction)")
+    if not cfg.use_mixture:
+        kl = ("to the previous posterior" if v.kl_to == "previous" else "to N(0, I)")
+    else:
+        kl = "to the mixture prior"
+    text = (f"ELBO: reconstruction {rec}, KL {kl} x {v.kl_weight:g}, {v.elbo_timesteps} ELBO "
+            f"timesteps x {v.decode_timesteps} decoded transitions")
+    if cfg.use_hlc:
+        text += (f"; + {v.lambda_hcr:g} HCR + {v.lambda_lcr:g} LCR ({v.contrastive_mean.replace('_', ' ')} "
+                 f"mean, {v.similarity} similarity, tau {v.tau:g})")
+    return text
+
+
 def _last_progress(folder: Path) -> dict[str, str]:
     import csv
 
@@ -205,6 +222,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
+        f"| VAE objective | {objective_text(cfg)} |",
         *[f"| {field} | {text} |" for field, text in experimental.card_rows(cfg.experimental)],
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",

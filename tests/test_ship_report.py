@@ -435,3 +435,12 @@ def test_benchmark_label_names_every_lever_of_any_config_layout() -> None:
     assert benchmark_label({"env": env, "vae": {"task_loss_coef": 0.0}}, {}) == "ml1 (reach-v3)"
     frozen = benchmark_label({"env": env, "experimental": {"encoder_freeze": {"at_env_steps": 5}}}, {})
     assert "frozen from 5 env steps" in frozen
+
+
+def test_card_names_the_vae_objective(shipped: Path) -> None:
+    ck = ckpt_io.load(shipped)
+    card = ship.write_card(ck, read_eval(shipped), shipped, name="x", machine="m", eval_command="c")
+    row = next(line for line in card.splitlines() if line.startswith("| VAE objective |"))
+    assert "ELBO: reconstruction" in row and "KL" in row
+    old = dataclasses.replace(ck.cfg, vae=dataclasses.replace(ck.cfg.vae, reconstruction="mean"))
+    assert "averaged over the decoded transitions" in ship.objective_text(old)
