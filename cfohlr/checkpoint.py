@@ -17,6 +17,7 @@ checkpoint for the whole run (a `.NAME.lock` file beside it), so two never write
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -392,6 +393,9 @@ def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
             part = data.get(section)
             if isinstance(part, dict) and name in part:
                 experimental.setdefault(lever.NAME, {})[new] = part.pop(name)
+        if isinstance(experimental, dict):  # every lever spelled out, off unless set
+            experimental[lever.NAME] = {**dataclasses.asdict(lever.Settings()),
+                                        **experimental.get(lever.NAME, {})}
     for (section, name), off in _REMOVED_OPTIONS.items():
         part = data.get(section)
         if not isinstance(part, dict) or name not in part:
