@@ -134,16 +134,25 @@ def stamp(path: str | Path) -> float:
         return 0.0
 
 
-def label(path: Path, roots: tuple[Path, ...] | None = None) -> str:
-    """A short name for the picker: the path relative to its root (runs/NAME for a run)."""
+def _under_root(path: Path, roots: tuple[Path, ...] | None) -> tuple[Path, tuple[str, ...]] | None:
+    """(the root holding path, the folder names below it, a run's trailing "checkpoint"
+    dropped), or None when no root holds it."""
     for root in roots if roots is not None else checkpoint_roots():
         try:
             rel = path.relative_to(root.resolve())
         except ValueError:
             continue
-        parts = rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
-        return f"{root.name}/{'/'.join(parts)}" if parts else root.name
-    return str(path)
+        return root, rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
+    return None
+
+
+def label(path: Path, roots: tuple[Path, ...] | None = None) -> str:
+    """A short name for the picker: the path relative to its root (runs/NAME for a run)."""
+    found = _under_root(path, roots)
+    if found is None:
+        return str(path)
+    root, parts = found
+    return f"{root.name}/{'/'.join(parts)}" if parts else root.name
 
 
 @dataclass(frozen=True)
@@ -184,17 +193,13 @@ def entry(path: Path, roots: tuple[Path, ...] | None = None) -> Entry:
     """The picker's group and name of a checkpoint folder."""
     group = _benchmark(path, stamp(path))
     name = label(path, roots)
-    for root in roots if roots is not None else checkpoint_roots():
-        try:
-            rel = path.relative_to(root.resolve())
-        except ValueError:
-            continue
-        parts = rel.parts[:-1] if rel.parts and rel.parts[-1] == "checkpoint" else rel.parts
+    found = _under_root(path, roots)
+    if found is not None:
+        root, parts = found
         if root in shipped_roots(roots) and parts:
             if parts[0] == EXPERIMENTS and len(parts) > 1:
                 group, parts = EXPERIMENTS, parts[1:]
             name = "/".join(parts)
-        break
     return Entry(path, group, name)
 
 
