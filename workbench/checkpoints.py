@@ -64,14 +64,13 @@ def find_checkpoints(roots: tuple[Path, ...] | None = None) -> list[Path]:
 
 
 def best_by_score(scores: dict[Path, float | None]) -> Path | None:
-    """The path with the highest score; None when no path has a score or the top score is tied
-    (the caller then keeps its usual default)."""
+    """The path with the highest score, the first by name among a tie (file times say nothing
+    in a fresh clone); None when no path has a score (the caller keeps its usual default)."""
     scored = {p: v for p, v in scores.items() if v is not None and v == v}  # drop None and NaN
     if not scored:
         return None
     top = max(scored.values())
-    best = [p for p, v in scored.items() if v == top]
-    return best[0] if len(best) == 1 else None
+    return min((p for p, v in scored.items() if v == top), key=lambda p: p.name)
 
 
 def r2_test_success(path: Path) -> float | None:
@@ -116,8 +115,8 @@ def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
 
 def default_checkpoint(found: list[Path], roots: tuple[Path, ...] | None = None) -> Path | None:
     """The checkpoint the picker opens on: among `found` those under a shipped root, the one with
-    the highest test rollout-2 success in its eval.json; None (keep the newest-first default)
-    when none has one or the best is tied. Oracle checkpoints (is_oracle) and those under
+    the highest test rollout-2 success in its eval.json (the first by name among a tie); None
+    (keep the newest-first default) when none has one. Oracle checkpoints (is_oracle) and those under
     checkpoints/experiments/ are left out."""
     shipped = [r.resolve() for r in shipped_roots(roots) if r.is_dir()]
     candidates = [p for p in found if any(p.resolve().is_relative_to(r) for r in shipped)
