@@ -358,7 +358,9 @@ def test_replay_records_plays_and_survives_every_change(
     page.wait_for_function(
         "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
         "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 10)")
-    slider = page.locator("[data-testid='stSlider']").filter(has_text="Frame")
+    # The seek slider is redrawn as a new widget at each frame, so for a moment the old copy may
+    # still be in the page beside the new one: read the newest.
+    slider = page.locator("[data-testid='stSlider']").filter(has_text="Frame").last
     assert int(slider.locator("input[type=range]").input_value()) > 0
     page.get_by_role("button", name="Pause", exact=True).click()
     page.wait_for_timeout(1500)
