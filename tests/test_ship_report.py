@@ -369,10 +369,10 @@ def test_smoothing_and_seed_means() -> None:
 # ------------------------------------------------------------------------------ workbench default
 
 
-def test_best_by_score_picks_the_single_best_and_falls_back_on_ties() -> None:
+def test_best_by_score_picks_the_best_and_the_first_by_name_on_ties() -> None:
     a, b, c = Path("a"), Path("b"), Path("c")
     assert checkpoints.best_by_score({a: 0.2, b: 0.5, c: None}) == b
-    assert checkpoints.best_by_score({a: 0.5, b: 0.5}) is None
+    assert checkpoints.best_by_score({b: 0.5, a: 0.5}) == a
     assert checkpoints.best_by_score({a: None, b: float("nan")}) is None
     assert checkpoints.best_by_score({}) is None
 

@@ -771,10 +771,3 @@ def test_evaluation_page_shows_instruction_ablations(monkeypatch: pytest.MonkeyP
     modes = next(f["instructions"].tolist() for f in frames if "instructions" in f.columns)
     assert modes == ["own", "constant"]
 
-
-def test_a_tie_for_the_best_checkpoint_opens_the_first_by_name() -> None:
-    """In a fresh clone every file has the same time, so a tie must not fall back to it."""
-    best = checkpoints.best_by_score({Path("b/x-s1"): 0.14, Path("a/x-s0"): 0.14,
-                                      Path("c/y"): 0.1, Path("d/z"): None})
-    assert best == Path("a/x-s0")
-    assert checkpoints.best_by_score({Path("a"): None}) is None
