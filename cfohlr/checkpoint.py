@@ -188,7 +188,8 @@ def recover(path: str | Path, owner: bool = False) -> Path:
         elif old.is_dir():
             os.rename(old, path)
     except OSError:
-        pass  # another process recovered it first
+        if not path.is_dir():  # not another process recovering it first: a real failure
+            raise
     return path
 
 

@@ -435,20 +435,24 @@ def aggregate(reports: Sequence[dict[str, Any]], confidence: float = 0.95,
             "splits": splits}
 
 
+def instruction_means(report: dict[str, Any], split: str) -> list[tuple[str, dict[str, Any]]]:
+    """[(instructions, the split's mean block)] of an eval dict: "own" first, then each ablation
+    of its "instructions" that has the split; [] without ablations or the split."""
+    ablations = report.get("instructions") or {}
+    if not ablations or split not in report["splits"]:
+        return []
+    return [("own", report["splits"][split]["mean"]),
+            *((m, a["splits"][split]["mean"]) for m, a in ablations.items() if split in a["splits"])]
+
+
 def instruction_lines(reports: Sequence[dict[str, Any]]) -> list[str]:
     """One line per (checkpoint, split, instructions) of the reports that ran instruction
     ablations: mean success over classes per rollout, own instructions first."""
     lines = []
     for report in reports:
-        ablations = report.get("instructions")
-        if not ablations:
-            continue
         name = Path(report["checkpoint"]["path"]).name
-        for split, block in report["splits"].items():
-            rows = [("own", block), *((m, a["splits"][split]) for m, a in ablations.items()
-                                      if split in a["splits"])]
-            for mode, b in rows:
-                mean = b["mean"]
+        for split in report["splits"]:
+            for mode, mean in instruction_means(report, split):
                 succ = " / ".join(f"{100 * v:.1f}" for v in mean["success"])
                 lines.append(f"{name} {split} instructions {mode:<8}: success r1..r"
                              f"{len(mean['success'])} {succ} %, max {100 * mean['success_max']:.1f} %")

@@ -201,13 +201,18 @@ class Trainer:
             cfg.env, cfg.seed, goal_observable=oracle.goal_observable(cfg.experimental.oracle))
         self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
-        # The hidden goals, only as targets of the experimental task decoder.
+        # The hidden goals: targets of the experimental task decoder and, on one-class benchmarks,
+        # of the belief diagnostics' goal read-out; never an input of the agent.
+        tasks = self.benchmark.train_tasks
+        one_class = (len(self.benchmark.train_classes) == 1
+                     and all(t.task is not None for t in tasks))
         self.goal_of: dict[str, torch.Tensor] = {}
-        if self.agent.task_decoder is not None:
-            goals = torch.from_numpy(task_goals(self.benchmark.train_tasks))
-            self.goal_of = {t.task_id: g for t, g in zip(self.benchmark.train_tasks, goals,
-                                                         strict=True)}
-            self.agent.task_decoder.set_goal_stats(goals)
+        if self.agent.task_decoder is not None or one_class:
+            goals = torch.from_numpy(task_goals(tasks))
+            self.goal_of = {t.task_id: g for t, g in zip(tasks, goals, strict=True)}
+            if self.agent.task_decoder is not None:
+                self.agent.task_decoder.set_goal_stats(goals)
+        self.goal_readout = GoalReadout() if one_class else None
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
                       "instr_dim": instr_dim, "n_components": self.n_components}
         self.ppo_opt = torch.optim.Adam(self.agent.policy_parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -287,8 +292,8 @@ class Trainer:
         tasks = batch.tasks
         category = torch.tensor([t.category_index for t in tasks])
         task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
-        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks]) if self.goal_of
-                     else None)
+        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks])
+                     if self.agent.task_decoder is not None else None)
         s = batch.storage
         self.vae_buffer.add(s.prev_obs, s.env_actions, s.rewards, s.next_obs, s.rollout_done,
                             category, task_id, task_goal)
@@ -360,24 +365,11 @@ class Trainer:
                     torch.stack([self.instr[c] for c in classes]).to(self.device)).cpu()
             row |= gate_metrics(by_class)
         row |= belief_metrics(s.feats, self.agent.latent_dim, H)
-        readout = self._goal_readout()
-        if readout is not None:
-            readout.add(s.feats[min(H, T - 1), :, :self.agent.latent_dim],
-                        torch.stack([self._readout_goals[t.task_id] for t in batch.tasks]))
-            row["belief/goal_readout_m"] = readout.error_m()
+        if self.goal_readout is not None:
+            self.goal_readout.add(s.feats[min(H, T - 1), :, :self.agent.latent_dim],
+                                  torch.stack([self.goal_of[t.task_id] for t in batch.tasks]))
+            row["belief/goal_readout_m"] = self.goal_readout.error_m()
         return row
-
-    def _goal_readout(self) -> GoalReadout | None:
-        """The goal read-out of the belief diagnostics, for one-class benchmarks (ML1, smoke)
-        whose tasks carry Meta-World goals; built on first use."""
-        if not hasattr(self, "_readout"):
-            self._readout: GoalReadout | None = None
-            tasks = self.benchmark.train_tasks
-            if len(self.benchmark.train_classes) == 1 and all(t.task is not None for t in tasks):
-                goals = torch.from_numpy(task_goals(tasks))
-                self._readout_goals = {t.task_id: g for t, g in zip(tasks, goals, strict=True)}
-                self._readout = GoalReadout()
-        return self._readout
 
     # ---------------------------------------------------------------- loop, logging, saving
     def run(self) -> Path:
@@ -486,7 +478,7 @@ class Trainer:
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
-        readout = getattr(self, "_readout", None)
+        readout = self.goal_readout
         if readout is not None and readout.pairs:  # the goal read-out's FIFO, so resume goes on alike
             optim["goal_readout"] = {
                 "means": torch.from_numpy(np.stack([m for m, _ in readout.pairs])),
@@ -515,7 +507,7 @@ class Trainer:
             torch.set_rng_state(ck.optim_state["torch_rng"].cpu())
             self.generator.set_state(ck.optim_state["generator"].cpu())
             held = ck.optim_state.get("goal_readout")
-            if held is not None and (readout := self._goal_readout()) is not None:
+            if held is not None and (readout := self.goal_readout) is not None:
                 for m, g in zip(held["means"].cpu().numpy(), held["goals"].cpu().numpy(), strict=True):
                     readout.pairs.append((m, g))
         if ck.resume_tensors:

@@ -23,6 +23,7 @@ from cfohlr.evaluate import (
     aggregate,
     evaluate_checkpoint,
     group_reports,
+    instruction_means,
     is_stale,
     read_eval,
     write_eval,
@@ -128,13 +129,8 @@ def instruction_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str
     """Rows of the instruction table: per checkpoint and instructions (own, then the ablations of
     its eval.json's "instructions"), mean success % over classes per rollout and max."""
     rows = []
-    for e, ablations in ablated:
-        blocks = [("own", e.report["splits"].get(split)),
-                  *((mode, a["splits"].get(split)) for mode, a in ablations.items())]
-        for mode, block in blocks:
-            if block is None:
-                continue
-            mean = block["mean"]
+    for e, _ in ablated:
+        for mode, mean in instruction_means(e.report, split):
             row = {"checkpoint": label(e.path), "instructions": mode}
             row |= {f"success r{k + 1} %": f"{100 * v:.1f}" for k, v in enumerate(mean["success"])}
             row["success max %"] = f"{100 * mean['success_max']:.1f}"
