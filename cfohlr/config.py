@@ -42,6 +42,13 @@ class EnvConfig:
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
+    backend: Literal["local", "ray"] = "local"
+    """Who collects the meta-episodes: local = this machine's shared-memory sampler (n_workers
+    processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the
+    acting agent (needs the distributed extra; RAY_ADDRESS or `ray start` for a cluster)."""
+    ray_actors: int = 0
+    """Rollout actors of the ray backend (each owns a group of the n_envs envs); 0 = one per
+    CPU Ray reports, at most n_envs."""
 
     @property
     def meta_episode_len(self) -> int:
@@ -343,6 +350,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "env.n_roll": (1, None, False),
     "env.n_envs": (1, None, False),
     "env.n_workers": (0, None, False),
+    "env.ray_actors": (0, None, False),
     "env.instances_per_category": (1, None, False),
     "model.state_embed_dim": (1, None, False),
     "model.action_embed_dim": (1, None, False),

@@ -199,6 +199,7 @@ class Trainer:
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
         self.sampler = sampler or Sampler.from_config(
             cfg.env, cfg.seed, goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+        self.remote = None  # the ray backend's collector, when env.backend = ray
         self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
         # The hidden goals: targets of the experimental task decoder and, on one-class benchmarks,
@@ -213,6 +214,11 @@ class Trainer:
             if self.agent.task_decoder is not None:
                 self.agent.task_decoder.set_goal_stats(goals)
         self.goal_readout = GoalReadout() if one_class else None
+        if cfg.env.backend == "ray":
+            from cfohlr.distributed import open_collector  # the optional extra, imported on use
+
+            self.remote = open_collector(cfg, self.sampler.obs_dim, self.sampler.act_dim,
+                                         instr_dim, self.n_components)
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
                       "instr_dim": instr_dim, "n_components": self.n_components}
         self.ppo_opt = torch.optim.Adam(self.agent.policy_parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -281,9 +287,14 @@ class Trainer:
                            rollout_done=torch.from_numpy(res.rollout_done).float())
 
         obs_rms = self.obs_rms if cfg.ppo.norm_obs else None
-        out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill)
-        final_obs = obs_rms.normalize(out.final_obs) if obs_rms is not None else out.final_obs
-        last_value = agent.value(final_obs, out.final_feat, instr).cpu()
+        if self.remote is not None:
+            # Ray actors run the same loop on their envs with this iteration's weights.
+            storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr)
+        else:
+            out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill)
+            final_obs, final_feat = out.final_obs.to(dev), out.final_feat
+        final_obs = obs_rms.normalize(final_obs) if obs_rms is not None else final_obs
+        last_value = agent.value(final_obs, final_feat, instr).cpu()
         return Collected(tasks, storage, instr.cpu(), last_value)
 
     def update_vae(self, batch: Collected, encoder_frozen: bool) -> dict[str, float]:
@@ -384,6 +395,8 @@ class Trainer:
                 self._loop(total)
         finally:
             self.sampler.close()
+            if self.remote is not None:
+                self.remote.close()
             for s, h in prev_handlers.items():
                 signal.signal(s, h)
             self.lock.release()
@@ -493,7 +506,8 @@ class Trainer:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
         if to_dict(ck.cfg) != to_dict(self.cfg):
             changed = _config_diff(ck.cfg, self.cfg)
-            free = ("train.", "device", *(f"experimental.{m.NAME}" for m in LEVERS
+            # The backend changes who steps the envs, not what they return (same seeds, same data).
+            free = ("train.", "device", "env.backend", "env.ray_actors", *(f"experimental.{m.NAME}" for m in LEVERS
                                           if getattr(m, "CHANGEABLE_ON_RESUME", False)))
             if any(not k.startswith(free) for k in changed):
                 raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
