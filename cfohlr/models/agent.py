@@ -161,10 +161,12 @@ class Agent(nn.Module):
         z = (action - mean) * torch.exp(-self.log_std)
         return (-0.5 * z.pow(2) - self.log_std - _HALF_LOG_2PI).sum(-1)
 
-    def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False
-            ) -> tuple[Tensor, Tensor, Tensor]:
+    def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False,
+            noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """obs (B, obs_dim) normalised, feat (B, F) raw belief, instr (B, D) -> (action
-        (B, act_dim) unclipped, logp (B,), value (B,)). deterministic: the action is the mean."""
+        (B, act_dim) unclipped, logp (B,), value (B,)). deterministic: the action is the mean.
+        noise (B, act_dim): the standard-normal draw to use (default: drawn here from torch's
+        RNG), so that envs acted on in groups get the numbers one draw for all would give."""
         feat = self._policy_feat(feat)
         obs_feat = torch.cat([obs, feat], dim=-1)
         mean = self._action_mean(obs, feat, instr, obs_feat)
@@ -176,7 +178,7 @@ class Agent(nn.Module):
             action = mean
             logp = (-norm).expand(mean.shape[0])
         else:
-            eps = torch.randn_like(mean)
+            eps = torch.randn_like(mean) if noise is None else noise.to(mean)
             action = torch.addcmul(mean, torch.exp(self.log_std), eps)
             logp = -0.5 * (eps * eps).sum(-1) - norm
         return action, logp, self.critic(obs_feat).squeeze(-1)
