@@ -1,0 +1,147 @@
+"""The ray rollout backend (cfohlr.distributed): the same trajectories as the local sampler, a
+training run through `cfohlr train --env.backend ray`, actors on two nodes of a local cluster, and
+the one-line error without Ray. Each test starts its own Ray (a few seconds on this machine) and
+leaves none running."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from cfohlr import checkpoint as ckpt_io
+from cfohlr import cli
+from cfohlr.config import ConfigError, preset
+from cfohlr.distributed import (
+    RayMissing,
+    env_blocks,
+    import_ray,
+    init_ray,
+    n_actors_for,
+    open_collector,
+)
+from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS
+from cfohlr.train import Trainer
+
+try:
+    ray = import_ray()  # before any other import of ray: a local Ray then binds to 127.0.0.1
+except RayMissing:
+    pytest.skip("ray is not installed (pip install -e '.[distributed]')", allow_module_level=True)
+
+H = 10  # short rollouts: 2 * H steps per meta-episode
+
+
+def _smoke(backend: str, actors: int = 0, variant: str = "varibad"):
+    base = preset("smoke")
+    return dataclasses.replace(base, variant=variant, env=dataclasses.replace(
+        base.env, horizon=H, backend=backend, ray_actors=actors))
+
+
+@pytest.fixture(autouse=True)
+def no_ray_left() -> Iterator[None]:
+    yield
+    running = ray.is_initialized()
+    if running:
+        ray.shutdown()
+    assert not running, "a test left Ray running"
+
+
+def test_ray_collect_is_the_local_collect(tmp_path: Path) -> None:
+    local = Trainer(_smoke("local"), tmp_path / "local", quiet=True)
+    remote = Trainer(_smoke("ray", actors=2), tmp_path / "ray", quiet=True)
+    try:
+        assert remote.remote.owns_ray  # RAY_ADDRESS unset: it started a Ray of its own
+        assert remote.remote.blocks == [(0, 2), (2, 4)]
+        remote.agent.load_state_dict(local.agent.state_dict())
+        tasks = local.task_sampler.sample()
+        torch.manual_seed(7)
+        a = local.collect(tasks)
+        rng_local = torch.get_rng_state()
+        torch.manual_seed(7)
+        b = remote.collect(tasks)
+        # Bit for bit, every stored field and the bootstrap value; and the learner's RNG is where
+        # the local loop leaves it, so the updates after the collect draw the same numbers.
+        for name in STORAGE_FIELDS:
+            assert torch.equal(getattr(a.storage, name), getattr(b.storage, name)), name
+        assert b.storage.full
+        assert torch.equal(a.last_value, b.last_value)
+        assert torch.equal(rng_local, torch.get_rng_state())
+        stats = remote.remote.last
+        assert stats.actor_steps == [2 * H * 2, 2 * H * 2]
+        assert stats.weights_bytes == sum(v.numel() * v.element_size()
+                                          for v in [*remote.agent.state_dict().values(),
+                                                    *remote.obs_rms.state_dict().values()])
+        assert stats.returned_bytes > 0 and stats.noise_bytes == 2 * H * 4 * 4 * 4
+    finally:
+        remote.remote.close()
+        for t in (local, remote):
+            t.sampler.close()
+            t.lock.release()
+    assert not ray.is_initialized()  # close() shut down the Ray it started
+
+
+def test_cli_train_with_the_ray_backend_writes_the_local_runs_checkpoint(tmp_path: Path) -> None:
+    args = ["--preset", "smoke", "--variant", "varibad", "--env.horizon", str(H),
+            "--train.total-env-steps", str(2 * 4 * 2 * H), "--quiet"]
+    assert cli.main(["train", *args, "--env.backend", "ray", "--out", str(tmp_path / "ray")]) == 0
+    assert cli.main(["train", *args, "--out", str(tmp_path / "local")]) == 0
+    ck = ckpt_io.load(tmp_path / "ray" / "checkpoint")
+    ref = ckpt_io.load(tmp_path / "local" / "checkpoint")
+    assert ck.cfg.env.backend == "ray" and ck.meta["env_steps"] == 2 * 4 * 2 * H
+    ours, theirs = ck.agent.state_dict(), ref.agent.state_dict()
+    assert all(torch.equal(ours[k], theirs[k]) for k in theirs)  # same seed, same run
+
+
+def test_two_node_cluster_collects_from_actors_on_both_nodes(tmp_path: Path) -> None:
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        ray.init(address=cluster.address, log_to_driver=False, logging_level="WARNING")
+        nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+        assert len(nodes) == 2
+        base = preset("ml1")
+        cfg = dataclasses.replace(base, variant="varibad", env=dataclasses.replace(
+            base.env, horizon=5, n_envs=4, instances_per_category=4, backend="ray", ray_actors=2))
+        trainer = Trainer(cfg, tmp_path / "run", quiet=True)
+        try:
+            assert not trainer.remote.owns_ray  # joined the cluster this process connected to
+            row = trainer.iteration()
+            assert row["env_steps"] == 4 * 2 * 5
+            assert set(trainer.remote.node_ids) == nodes  # one actor on each node
+        finally:
+            trainer.remote.close()
+            trainer.sampler.close()
+            trainer.lock.release()
+        ray.shutdown()
+    finally:
+        cluster.shutdown()
+
+
+def test_without_ray_the_backend_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(RayMissing) as err:
+        open_collector(_smoke("ray"), 39, 4, 0, 1)
+    assert isinstance(err.value, ConfigError)  # the CLI prints it as one line
+    assert INSTALL_HINT in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(RayMissing):
+        init_ray()
+
+
+def test_actor_counts_and_env_blocks() -> None:
+    cfg = _smoke("ray")  # 4 envs
+    assert n_actors_for(cfg, cluster_cpus=2) == 2
+    assert n_actors_for(cfg, cluster_cpus=16) == 4  # at most one actor per env
+    with pytest.raises(ConfigError, match="exceeds env.n_envs"):
+        n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=5)), 16)
+    with pytest.raises(ConfigError, match="has 2 CPUs"):
+        n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=3)), 2)
+    assert env_blocks(5, 2) == [(0, 3), (3, 5)]
+    with pytest.raises(ValueError):
+        env_blocks(2, 3)
