@@ -1,4 +1,4 @@
-"""Command line: `cfohlr train | info | evaluate | latents | export-figures | ship | report`.
+"""Command line: `cfohlr train | info | evaluate | latents | export-figures | ship | report | sweep`.
 
 Each command's argument parsing lives in its own module here (cfohlr.cli.train, ...; the module
 is named after the command, `-` as `_`), with a `main(argv) -> exit status`; this package only
@@ -24,9 +24,10 @@ commands:
   export-figures  write the paper's figure set (PNG, SVG, PDF) for a checkpoint
   ship            copy a run's checkpoint for shipping, evaluate it, write its model card
   report          the results report (markdown + learning curves) of shipped checkpoints
+  sweep           train a variant x seed grid on Ray, resumable (cfohlr sweep --help)
 """
 
-COMMANDS = ("train", "info", "evaluate", "latents", "export-figures", "ship", "report")
+COMMANDS = ("train", "info", "evaluate", "latents", "export-figures", "ship", "report", "sweep")
 
 
 def main(argv: list[str] | None = None) -> int:
