@@ -42,6 +42,9 @@ class EnvConfig:
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
+    double_buffer: bool = False
+    """Act on one half of the envs while the other half steps in its workers (needs n_workers
+    >= 2); off: every env acts, then every env steps (lock-step)."""
     backend: Literal["local", "ray"] = "local"
     """Who collects the meta-episodes: local = this machine's shared-memory sampler (n_workers
     processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the

@@ -506,9 +506,10 @@ class Trainer:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
         if to_dict(ck.cfg) != to_dict(self.cfg):
             changed = _config_diff(ck.cfg, self.cfg)
-            # The backend changes who steps the envs, not what they return (same seeds, same data).
-            free = ("train.", "device", "env.backend", "env.ray_actors", *(f"experimental.{m.NAME}" for m in LEVERS
-                                          if getattr(m, "CHANGEABLE_ON_RESUME", False)))
+            # Who steps the envs, and in which order, changes no part of the method.
+            free = ("train.", "device", "env.backend", "env.ray_actors", "env.double_buffer",
+                    *(f"experimental.{m.NAME}" for m in LEVERS
+                      if getattr(m, "CHANGEABLE_ON_RESUME", False)))
             if any(not k.startswith(free) for k in changed):
                 raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
                                      "only train.*, device and schedules may change on resume")

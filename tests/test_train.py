@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import math
 import os
 import signal
 import subprocess
@@ -45,6 +46,20 @@ def test_cli_smoke_run_writes_a_loadable_checkpoint(tmp_path):
         assert key in progress[0]
     info = subprocess.run(CLI + ["info", str(out)], cwd=ROOT, capture_output=True, text=True)
     assert info.returncode == 0 and "cfohlr" in info.stdout
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("variant", ["cfohlr", "varibad"])
+def test_smoke_trains_on_cuda_with_the_envs_on_cpu(tmp_path, variant):
+    """--device cuda: acting and both updates on the GPU, the sampler's envs on CPU workers,
+    storage on the CPU; the checkpoint loads on the CPU and acts there."""
+    cfg = dataclasses.replace(smoke(2), variant=variant, device="cuda")
+    Trainer(cfg, tmp_path / "run", quiet=True).run()
+    for row in rows(tmp_path / "run" / "progress.csv"):
+        assert all(math.isfinite(float(v)) for k, v in row.items() if k.startswith(("vae/", "ppo/")))
+    ck = ckpt_io.load(tmp_path / "run", device="cpu")
+    assert ck.meta["device"] == "cuda" and ck.meta["env_steps"] == cfg.train.total_env_steps
+    assert all(p.device.type == "cpu" for p in ck.agent.parameters())
 
 
 def test_refuses_to_overwrite_a_run_without_resume(tmp_path):

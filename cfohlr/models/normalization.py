@@ -25,8 +25,9 @@ class RunningMeanStd(nn.Module):
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
-        """x: (..., *shape); every leading index is one sample."""
-        x = x.reshape(-1, *self.mean.shape).to(torch.float64)
+        """x: (..., *shape); every leading index is one sample (on any device: the statistics
+        stay where the module is, e.g. CPU storage folded into a CUDA agent's normaliser)."""
+        x = x.reshape(-1, *self.mean.shape).to(self.mean)
         batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
         delta = batch_mean - self.mean
         total = self.count + n
@@ -64,5 +65,5 @@ class RewardScaler(nn.Module):
             discounted[t] = returns
         if update:
             self.ret_rms.update(discounted)
-        std = torch.sqrt(self.ret_rms.var + 1e-8)
+        std = torch.sqrt(self.ret_rms.var + 1e-8).to(rewards.device)
         return (rewards.to(torch.float64) / std).clamp(-self.clip, self.clip).to(rewards.dtype)
