@@ -7,7 +7,10 @@ score is the mean over its goals (and evaluation seeds); a split's is the mean o
 Across checkpoints of one variant (training seeds): mean with a 95% t-interval, optionally the
 IQM with a bootstrap interval (cfohlr.stats).
 
-eval.json (schema "cfohlr-eval", version 1) is written into the checkpoint folder:
+An evaluation (schema "cfohlr-eval", version 1) is stored as its own file beside the
+checkpoint, evals/<splits>-<goals>g-<seeds>s-<policy>-<time>.json (store_evaluation);
+the checkpoint's eval.json (a shipped evaluation: what the card and the report show) is
+written only when there is none, or when asked for by name (cfohlr evaluate --out):
     schema, schema_version, created_at
     checkpoint: path, variant, benchmark, seed, iteration, env_steps, saved_at
     settings:   splits, goals, seeds, deterministic, policy ("mean action" | "sampled"), horizon,
@@ -21,7 +24,6 @@ eval.json (schema "cfohlr-eval", version 1) is written into the checkpoint folde
     instructions (optional): {"shuffled" | "constant": {"description": str, "splits": {...}}}:
                 the same episodes with other instructions for the expert gate (issue: does the
                 instruction matter?); "splits" as above, for the own instructions
-Success values are fractions in [0, 1]; returns are raw Meta-World rewards summed over H steps.
 Success values are fractions in [0, 1]; returns are raw Meta-World rewards summed over H steps.
 """
 
@@ -47,6 +49,8 @@ SCHEMA = "cfohlr-eval"
 SCHEMA_VERSION = 1
 SUMMARY_SCHEMA = "cfohlr-eval-summary"
 EVAL_FILE = "eval.json"
+EVALS_DIR = "evals"
+"""Beside a checkpoint (or its run folder): every evaluation run, one file each."""
 SPLIT_CHOICES = ("train", "test", "both")
 INSTRUCTION_ABLATIONS = ("shuffled", "constant")
 """Other instructions for the gate: "shuffled" gives each class the next class's instruction (in
@@ -265,10 +269,11 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
                         progress: bool | Callable[[int], Any] = True, write: bool = True,
                         command: str | None = None,
                         instructions: Sequence[str] = ()) -> dict[str, Any]:
-    """Evaluate one checkpoint; returns the eval.json dict (written into the checkpoint folder
-    when write). goals: instances per class (the first `goals`; clamped to what a class has,
-    with a note); seeds: evaluation seeds (policy noise when not deterministic). progress:
-    a tqdm bar (True), none (False), or a callable receiving the env steps of every step.
+    """Evaluate one checkpoint; returns the eval dict (stored as its own file in evals/ when
+    write, see store_evaluation; an existing eval.json is never replaced). goals: instances
+    per class (the first `goals`; clamped to what a class has, with a note); seeds: evaluation
+    seeds (policy noise when not deterministic). progress: a tqdm bar (True), none (False), or
+    a callable receiving the env steps of every step.
     instructions: INSTRUCTION_ABLATIONS to run too, on the same tasks, beside the own
     instructions (eval.json's "instructions")."""
     ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
@@ -294,7 +299,7 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
             report["timing"]["env_steps"] += int(other.env_steps)
     report = validate_eval(report)
     if write:
-        write_eval(ck.path / EVAL_FILE, report)
+        store_evaluation(ck.path, report)
     return report
 
 
@@ -375,6 +380,74 @@ def read_eval(path: str | Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise EvaluationError(f"{path} is unreadable ({type(e).__name__}: {e})") from None
     return validate_eval(report)
+
+
+def run_folder(path: str | Path) -> Path:
+    """The run folder of runs/NAME/checkpoint (its live progress.csv beside it), else the path."""
+    path = Path(path)
+    if path.name == "checkpoint" and (path.parent / "progress.csv").exists():
+        return path.parent
+    return path
+
+
+def evals_dir(folder: str | Path) -> Path:
+    """Where a checkpoint's evaluation runs are kept: RUN/evals/ for runs/NAME/checkpoint (a
+    trainer's next save replaces the checkpoint folder), else CHECKPOINT/evals/."""
+    return run_folder(folder) / EVALS_DIR
+
+
+def evaluation_name(report: dict[str, Any], stamp: str | None = None) -> str:
+    """The file name (no .json) of a run: "test+train-50g-1s-mean-20261216-103000"."""
+    s = report["settings"]
+    policy = "mean" if s.get("deterministic", True) else "sampled"
+    stamp = stamp or time.strftime("%Y%m%d-%H%M%S")
+    return f"{'+'.join(s['splits'])}-{s['goals']}g-{len(s['seeds'])}s-{policy}-{stamp}"
+
+
+def store_evaluation(folder: str | Path, report: dict[str, Any]) -> Path:
+    """Write an evaluation run as its own file evals/<evaluation_name>.json and return it. The
+    checkpoint's eval.json (a shipped evaluation, or an earlier run's) is never replaced; a
+    checkpoint without one gets this run as its eval.json too, so its card has scores."""
+    out = evals_dir(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    name = evaluation_name(report)
+    file = out / f"{name}.json"
+    n = 1
+    while file.exists():  # two runs within a second
+        n += 1
+        file = out / f"{name}-{n}.json"
+    write_eval(file, report)
+    own = ckpt_io.resolve(folder) / EVAL_FILE
+    if not own.exists():
+        write_eval(own, report)
+    return file
+
+
+def evaluation_files(folder: str | Path) -> list[Path]:
+    """A checkpoint's evaluations: its eval.json first (the default), then its runs in evals/,
+    newest first."""
+    own = ckpt_io.resolve(folder) / EVAL_FILE
+    where = evals_dir(folder)
+    runs = sorted(where.glob("*.json"), key=lambda f: f.stat().st_mtime,
+                  reverse=True) if where.is_dir() else []
+    return ([own] if own.exists() else []) + runs
+
+
+def episode_count(report: dict[str, Any]) -> int:
+    """Meta-episodes behind the report's own-instruction numbers (all splits and seeds)."""
+    return sum(len(block.get("task_id", [])) for block in report.get("episodes", {}).values())
+
+
+def describe_evaluation(report: dict[str, Any]) -> str:
+    """Which evaluation numbers come from: "test+train, 50 goals per class x 1 seed, mean
+    action, 250 episodes"."""
+    s = report.get("settings", {})
+    seeds = len(s.get("seeds", []))
+    episodes = episode_count(report)
+    goals = s.get("goals")
+    return (f"{'+'.join(s.get('splits', []))}, {goals} goal{'' if goals == 1 else 's'} per "
+            f"class x {seeds} seed{'' if seeds == 1 else 's'}, {s.get('policy', '?')}"
+            + (f", {episodes:,} episode{'' if episodes == 1 else 's'}" if episodes else ""))
 
 
 def is_stale(report: dict[str, Any], meta: dict[str, Any]) -> bool:

@@ -28,7 +28,7 @@ from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import experimental
-from cfohlr.evaluate import EVAL_FILE, evaluate_checkpoint, write_eval
+from cfohlr.evaluate import EVAL_FILE, episode_count, evaluate_checkpoint, write_eval
 
 CARD_FILE = "card.md"
 LATENT_FILE = "latent_scores.json"
@@ -234,7 +234,8 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         "",
         f"Zero-shot evaluation on the {splits} split(s): {settings['goals']} goals per task class "
         f"(fewer where a class has fewer), {settings['policy']}, H = {settings['horizon']}, "
-        f"evaluation seed(s) {', '.join(str(s) for s in settings['seeds'])}. Success is "
+        f"evaluation seed(s) {', '.join(str(s) for s in settings['seeds'])}, "
+        f"{episode_count(report)} meta-episodes. Success is "
         "`info[\"success\"]` at any step of the rollout; rollout 1 is zero-shot, rollout 2 follows "
         "one rollout of the same task, max is success in either. Returns are raw reward sums "
         "per rollout. The numbers are eval.json's.",

@@ -9,7 +9,7 @@ from pathlib import Path
 import streamlit as st
 
 from cfohlr.analysis import figures
-from cfohlr.evaluate import EvaluationError
+from cfohlr.evaluate import EvaluationError, evaluation_files
 from cfohlr.rollout import TaskSelectionError
 from workbench import cached, checkpoints, evaluation, session
 from workbench.exports import chart, checkpoint_name, stem, table
@@ -68,7 +68,7 @@ if message := st.session_state.pop("evaluation-done", None):
 files: list[Path | None] = []
 with st.expander("Evaluations shown", expanded=False):
     for path in chosen:
-        options = [str(f) for f in evaluation.evaluation_files(path)]
+        options = [str(f) for f in evaluation_files(path)]
         if not options:
             files.append(None)
             continue

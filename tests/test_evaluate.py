@@ -233,6 +233,33 @@ def test_command_line_writes_eval_json_and_prints_the_table(tmp_path, capsys):
     assert read_eval(a)["settings"]["command"].startswith("cfohlr evaluate ")
 
 
+def test_command_line_never_overwrites_an_eval_json(tmp_path, capsys):
+    """A second run is its own file in evals/ (as the workbench stores it); the checkpoint's
+    eval.json stays byte-identical unless --out names it."""
+    ck = make_checkpoint(tmp_path / "run" / "checkpoint")
+    (tmp_path / "run" / "progress.csv").write_text("iteration\n1\n")  # a run folder
+    assert main([str(ck), "--goals", "2", "--horizon", "5", "--quiet", "--split", "both"]) == 0
+    own = ck / "eval.json"
+    shipped = own.read_bytes()
+    first = sorted((tmp_path / "run" / "evals").glob("*.json"))
+    assert [f.name.split("-")[:4] for f in first] == [["train+test", "2g", "1s", "mean"]]
+    assert first[0].read_bytes() == shipped  # a checkpoint without eval.json gets the run too
+    capsys.readouterr()
+    assert main([str(ck), "--goals", "1", "--horizon", "5", "--quiet", "--stochastic"]) == 0
+    err = capsys.readouterr().err
+    assert own.read_bytes() == shipped
+    runs = sorted((tmp_path / "run" / "evals").glob("*.json"))
+    new = [f for f in runs if f not in first]
+    assert len(new) == 1 and new[0].name.startswith("test-1g-1s-sampled-")
+    assert f"wrote {new[0]}" in err and "1 goal per class x 1 seed, sampled" in err
+    assert read_eval(new[0])["settings"]["goals"] == 1
+    assert evaluate_mod.evaluation_files(ck) == [own, new[0], first[0]]  # eval.json first
+    assert main([str(ck), "--goals", "1", "--horizon", "5", "--quiet", "--out", str(own)]) == 0
+    assert own.read_bytes() != shipped and read_eval(own)["settings"]["goals"] == 1
+    with pytest.raises(SystemExit):
+        main([str(ck), str(ck), "--out", str(own)])
+
+
 def test_command_line_reports_bad_input_without_a_traceback(tmp_path, capsys):
     assert main([str(tmp_path / "nothing"), "--quiet"]) == 1
     assert "no checkpoint at" in capsys.readouterr().err

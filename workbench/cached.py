@@ -21,6 +21,7 @@ import streamlit as st
 from cfohlr.analysis import figures, gates, latents
 from cfohlr.analysis.progress import read_progress
 from cfohlr.analysis.replay import Recording
+from cfohlr.evaluate import run_folder
 from workbench import checkpoints, evaluation, session
 from workbench.progress import Progress, counting
 
@@ -29,7 +30,7 @@ from workbench.progress import Progress, counting
 
 def progress_file(folder: Path) -> Path | None:
     """The progress.csv of a run or checkpoint folder (a run's live one first)."""
-    run = checkpoints.run_folder(folder)
+    run = run_folder(folder)
     return next((f for f in (run / "progress.csv", folder / "progress.csv") if f.exists()), None)
 
 

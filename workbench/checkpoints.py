@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.evaluate import describe_evaluation
 
 ROOTS_ENV = "CFOHLR_CHECKPOINT_ROOTS"
 RUNS_ENV = "CFOHLR_RUNS_DIR"
@@ -206,25 +207,6 @@ def entries(found: list[Path], roots: tuple[Path, ...] | None = None) -> list[En
     """The checkpoints grouped (benchmarks by name, then experiments) and sorted by name."""
     out = [entry(p, roots) for p in found]
     return sorted(out, key=lambda e: (e.group == EXPERIMENTS, e.group.lower(), e.name.lower()))
-
-
-def run_folder(path: Path) -> Path:
-    """The run folder of runs/NAME/checkpoint (its live progress.csv), else the checkpoint itself."""
-    if path.name == "checkpoint" and (path.parent / "progress.csv").exists():
-        return path.parent
-    return path
-
-
-def describe_evaluation(report: dict[str, Any]) -> str:
-    """Which evaluation numbers come from: "test+train, 50 goals per class x 1 seed, mean
-    action, 250 episodes"."""
-    s = report.get("settings", {})
-    seeds = len(s.get("seeds", []))
-    episodes = len(report.get("episodes", []))
-    goals = s.get("goals")
-    return (f"{'+'.join(s.get('splits', []))}, {goals} goal{'' if goals == 1 else 's'} per "
-            f"class x {seeds} seed{'' if seeds == 1 else 's'}, {s.get('policy', '?')}"
-            + (f", {episodes:,} episode{'' if episodes == 1 else 's'}" if episodes else ""))
 
 
 @dataclass

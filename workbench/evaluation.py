@@ -7,7 +7,6 @@ varibad, the paper's Figure 4) needs a table and a grouped bar chart across summ
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,13 +25,11 @@ from cfohlr.evaluate import (
     instruction_means,
     is_stale,
     read_eval,
-    write_eval,
+    run_folder,
+    store_evaluation,
 )
-from workbench.checkpoints import label, run_folder
+from workbench.checkpoints import label
 from workbench.progress import Progress, counting
-
-EVALS_DIR = "evals"
-"""Beside a checkpoint: every evaluation run from the page, one file each."""
 
 METRICS = {"rollout 1": ("success", 0), "rollout 2": ("success", 1), "max": ("success_max", None)}
 """Bar-chart metrics: rollout 1 is zero-shot, max is success in either rollout."""
@@ -185,54 +182,18 @@ def total_steps(ck: ckpt_io.Checkpoint, split: str, goals: int, n_seeds: int,
 def run_evaluation(ck: ckpt_io.Checkpoint, *, split: str, goals: int, seeds: Sequence[int],
                    deterministic: bool = True, horizon: int | None = None,
                    progress: Progress | None = None) -> tuple[dict[str, Any], Path]:
-    """evaluate_checkpoint with a progress callback; the report is stored as its own file (see
-    store), never over an existing eval.json. Returns the report and its file."""
+    """evaluate_checkpoint with a progress callback; the report is stored as its own file
+    (cfohlr.evaluate.store_evaluation), never over an existing eval.json. Returns the report
+    and its file."""
     total = total_steps(ck, split, goals, len(seeds), horizon)
     report = evaluate_checkpoint(counting(ck, total, progress), split=split, goals=goals,
                                  seeds=list(seeds), deterministic=deterministic, horizon=horizon,
                                  progress=False, write=False,
                                  command="workbench Evaluation page")
-    return report, store(Path(ck.path), report)
+    return report, store_evaluation(ck.path, report)
 
 
 # ------------------------------------------------------------------------------ stored runs
-
-
-def evals_dir(folder: Path) -> Path:
-    """Where the page keeps its evaluations: RUN/evals/ for runs/NAME/checkpoint (a trainer's
-    next save replaces the checkpoint folder), else CHECKPOINT/evals/."""
-    return run_folder(Path(folder)) / EVALS_DIR
-
-
-def store(folder: Path, report: dict[str, Any]) -> Path:
-    """Write an evaluation run as evals/<splits>-<goals>g-<seeds>s-<policy>-<time>.json. The
-    checkpoint's eval.json (a shipped evaluation, or the CLI's) is never replaced; a checkpoint
-    without one gets this run as its eval.json too, so its card shows scores."""
-    s = report["settings"]
-    policy = "mean" if s.get("deterministic", True) else "sampled"
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = evals_dir(folder)
-    out.mkdir(parents=True, exist_ok=True)
-    name = f"{'+'.join(s['splits'])}-{s['goals']}g-{len(s['seeds'])}s-{policy}-{stamp}"
-    file = out / f"{name}.json"
-    n = 1
-    while file.exists():  # two runs within a second
-        n += 1
-        file = out / f"{name}-{n}.json"
-    write_eval(file, report)
-    own = ckpt_io.resolve(folder) / EVAL_FILE
-    if not own.exists():
-        write_eval(own, report)
-    return file
-
-
-def evaluation_files(folder: Path) -> list[Path]:
-    """The checkpoint's evaluations: its eval.json first (the default), then the page's runs,
-    newest first."""
-    own = ckpt_io.resolve(folder) / EVAL_FILE
-    runs = sorted(evals_dir(folder).glob("*.json"), key=lambda f: f.stat().st_mtime,
-                  reverse=True) if evals_dir(folder).is_dir() else []
-    return ([own] if own.exists() else []) + runs
 
 
 def source_label(folder: Path, file: Path) -> str:

@@ -1,4 +1,5 @@
-"""`cfohlr evaluate CKPT... [options]`: zero-shot tables, eval.json per checkpoint."""
+"""`cfohlr evaluate CKPT... [options]`: zero-shot tables; each run stored as its own file in
+the checkpoint's evals/ (never over its eval.json unless --out names it)."""
 
 from __future__ import annotations
 
@@ -15,10 +16,13 @@ from cfohlr.evaluate import (
     SPLIT_CHOICES,
     EvaluationError,
     aggregate,
+    describe_evaluation,
     evaluate_checkpoint,
     format_table,
     group_reports,
     instruction_lines,
+    store_evaluation,
+    write_eval,
 )
 from cfohlr.rollout import TaskSelectionError
 
@@ -27,7 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cfohlr evaluate",
         description="Zero-shot evaluation: success and return per task class and rollout. "
-                    "Writes eval.json into each checkpoint folder and prints a table; several "
+                    "Stores each run as its own file evals/<splits>-<goals>g-<seeds>s-<policy>-"
+                    "<time>.json beside the checkpoint (a checkpoint's eval.json, what its card "
+                    "shows, is written only when it has none) and prints a table; several "
                     "checkpoints of one variant (training seeds) get mean and 95%% t-interval.")
     parser.add_argument("checkpoints", nargs="+", help="checkpoint or run folders")
     parser.add_argument("--split", default="test", choices=SPLIT_CHOICES)
@@ -52,14 +58,34 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--iqm", action="store_true",
                         help="also report the IQM with 95%% bootstrap intervals")
     parser.add_argument("--summary", default=None, help="also write the across-run summary JSON")
-    parser.add_argument("--no-write", action="store_true", help="do not write eval.json")
+    parser.add_argument("--out", default=None,
+                        help="write the evaluation to this file instead of evals/ (one "
+                             "checkpoint only; naming the checkpoint's eval.json replaces it)")
+    parser.add_argument("--no-write", action="store_true", help="write no evaluation file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
+def _write(report: dict, out: str | None) -> None:
+    """Store the run (evals/, or --out) and say where, and what it measured."""
+    folder = Path(report["checkpoint"]["path"])
+    if out is not None:
+        written = [write_eval(out, report)]
+    else:
+        had_own = (folder / EVAL_FILE).exists()
+        written = [store_evaluation(folder, report)]
+        if not had_own:
+            written.append(folder / EVAL_FILE)  # the checkpoint had none: its card shows this
+    for file in written:
+        print(f"wrote {file} ({describe_evaluation(report)})", file=sys.stderr)
+
+
 def main(argv: list[str]) -> int:
     """Evaluate each checkpoint, print one table per (benchmark, variant); 0 done, 1 failed."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.out is not None and (args.no_write or len(args.checkpoints) != 1):
+        parser.error("--out takes one checkpoint and no --no-write")
     command = "cfohlr evaluate " + " ".join(shlex.quote(a) for a in argv)
     reports = []
     try:
@@ -68,12 +94,12 @@ def main(argv: list[str]) -> int:
                 path, split=args.split, goals=args.goals, seeds=args.seeds,
                 deterministic=not args.stochastic, classes=args.classes, horizon=args.horizon,
                 n_envs=args.n_envs, n_workers=args.n_workers, benchmark=args.benchmark,
-                device=args.device, progress=not args.quiet, write=not args.no_write,
+                device=args.device, progress=not args.quiet, write=False,
                 command=command, instructions=args.instructions)
             for note in report["notes"]:
                 print(f"note: {note}", file=sys.stderr)
             if not args.no_write:
-                print(f"wrote {Path(report['checkpoint']['path']) / EVAL_FILE}", file=sys.stderr)
+                _write(report, args.out)
             reports.append(report)
         summaries = []
         for group in group_reports(reports).values():
@@ -87,6 +113,9 @@ def main(argv: list[str]) -> int:
             print(line)
     except (EvaluationError, ckpt_io.CheckpointError, TaskSelectionError) as e:
         print(f"cfohlr evaluate: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # --out in a missing or read-only folder
+        print(f"cfohlr evaluate: cannot write {e.filename}: {e.strerror}", file=sys.stderr)
         return 1
     if args.summary:
         Path(args.summary).write_text(json.dumps(summaries[0] if len(summaries) == 1 else summaries,

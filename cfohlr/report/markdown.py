@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfohlr.evaluate import episode_count
 from cfohlr.report.collect import Group, ReportError, group, headline_split, scan
 from cfohlr.report.curves import CURVE_METRIC, group_curve
 from cfohlr.report.formatting import duration, fmt_interval, pct, rel, slug, steps
@@ -28,9 +29,12 @@ def _trained(gs: Sequence[Group], out: Path, h: str) -> list[str]:
         links = ", ".join(
             (f"[{m.name}]({rel(m.path / CARD_FILE, out.parent)})" if m.has_card else m.name)
             + (" (stale eval.json)" if m.stale else "") for m in g.members)
+        # Which evaluation each number comes from: the members' eval.json, episodes of each.
+        episodes = sorted({episode_count(m.report) for m in g.members})
         md.append(f"| {g.variant} | {', '.join(str(s) for s in g.seeds)} | {steps(g.env_steps)} "
-                  f"| {duration(wall)} | {'/'.join(st['splits'])}, {st['goals']} goals per class, "
-                  f"{st['policy']}, H = {st['horizon']} | {links} |")
+                  f"| {duration(wall)} | eval.json: {'/'.join(st['splits'])}, {st['goals']} goals "
+                  f"per class, {st['policy']}, H = {st['horizon']}, "
+                  f"{'/'.join(str(n) for n in episodes)} episodes each | {links} |")
     return md
 
 
