@@ -2,7 +2,8 @@
 
 - `latents`: z_t along meta-episodes (cached beside the checkpoint), t-SNE / PCA, separation.
 - `gates`: expert gate weights per instruction, edited texts, counterfactual episodes.
-- `replay`: record a meta-episode (geometry once, geom poses per frame) into an npz.
+- `replay`: record a meta-episode (geometry once, geom poses per frame) into an npz; videos.
+- `replay_figures`: a recording's reward, z_t and gate weights, beside a counterfactual's.
 - `progress`: a run's progress.csv as columns.
 - `figures`: plotly builders, pure functions of the data above.
 - `figure_set`: the paper's figure set of a checkpoint (gathers the data, builds the figures).

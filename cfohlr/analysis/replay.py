@@ -75,7 +75,8 @@ class Recording:
     gate: np.ndarray | None = None
     """(K,) gate weights of the instruction, gated variants only."""
     frames: np.ndarray | None = field(default=None, repr=False)
-    """(F, height, width, 3) uint8 rendered images, when rendered."""
+    """(ceil(F / render_every), height, width, 3) uint8 rendered images of frames 0,
+    render_every, 2 * render_every, ... (meta["render_every"]), when rendered."""
 
     @property
     def n_frames(self) -> int:
@@ -201,10 +202,11 @@ class _Recorder:
     """Collects frames from the rollout hooks."""
 
     def __init__(self, sampler: Sampler, latent_dim: int, render: tuple[int, int] | None,
-                 camera: str) -> None:
+                 camera: str, render_every: int = 1) -> None:
         self.sampler = sampler
         self.latent_dim = latent_dim
         self.render = render
+        self.render_every = max(1, int(render_every))
         self.camera = camera
         self.env: Any = None
         self.renderer: Any = None
@@ -218,7 +220,9 @@ class _Recorder:
     def _snapshot(self) -> tuple:
         d = self.env.data
         frame = None
-        if self.renderer is not None:
+        # Every snapshot is of the frame added next (a step's, or the reset after it).
+        index = len(self.rows["rollout"])
+        if self.renderer is not None and index % self.render_every == 0:
             self.renderer.update_scene(d, camera=self.camera)
             frame = self.renderer.render().copy()
         return (np.array(d.geom_xpos, np.float32), np.array(d.geom_xmat, np.float32),
@@ -311,12 +315,13 @@ def _make_renderer(model: Any, height: int, width: int) -> Any:
 def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
            obs_rms: Any = None, horizon: int = 500, n_roll: int = 2, deterministic: bool = True,
            seed: int = 0, render: tuple[int, int] | None = None, camera: str = "corner",
-           meta: dict[str, Any] | None = None,
+           render_every: int = 1, meta: dict[str, Any] | None = None,
            sampler_factory: Callable[[], Sampler] | None = None) -> Recording:
     """Record one meta-episode of `agent` (an Agent or a rollout.ScriptedPolicy) on `task`.
 
     instr (D,) or (1, D) the instruction embedding (None for variants without a gate);
-    render (height, width) also renders each frame from `camera` (needs MUJOCO_GL).
+    render (height, width) also renders every render_every-th frame from `camera` (needs
+    MUJOCO_GL; about 0.2 s a frame with a software OpenGL, so a video skips frames).
     """
     import torch
 
@@ -334,7 +339,7 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
         if sampler.n_envs != 1 or sampler.n_workers != 0:
             raise ValueError("record needs a sampler with one in-process env (n_envs=1, "
                              "n_workers=0)")
-        rec = _Recorder(sampler, latent_dim, render, camera)
+        rec = _Recorder(sampler, latent_dim, render, camera, render_every)
         try:
             res = run_meta_episodes(agent, [task], sampler, rows, obs_rms,
                                     deterministic=deterministic, seed=seed,
@@ -348,6 +353,7 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
             "split": task.split, "instruction": task.instruction, "horizon": sampler.horizon,
             "n_roll": sampler.n_roll, "deterministic": deterministic, "seed": seed,
             "latent_dim": latent_dim, "camera": camera if render else None,
+            "render_every": int(render_every) if render else None,
             "rollout_success": res.success[0].tolist(), "rollout_return": res.returns[0].tolist(),
             "wall_time_s": round(time.perf_counter() - t0, 3), **rec.labels, **(meta or {})}
     return Recording(info, rec.geometry, a["rollout"], a["step"], a["reward"], a["success"],
@@ -387,7 +393,46 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
     return rec
 
 
-def write_video(frames: np.ndarray, path: str | Path, fps: int = 30) -> Path:
+def frame_of_transition(t: int, horizon: int) -> int:
+    """The recording frame that shows the state after t transitions of a meta-episode (the
+    latents' time index: t = 0 the prior, t = 1..n_roll * H). Each rollout k has its reset
+    frame k * (H + 1) before its H step frames, so t = k * H + s (s in 1..H) is frame
+    k * (H + 1) + s."""
+    t, horizon = int(t), int(horizon)
+    if t <= 0:
+        return 0
+    k = (t - 1) // horizon
+    return k * (horizon + 1) + (t - k * horizon)
+
+
+def side_by_side(left: np.ndarray, right: np.ndarray, gap: int = 8) -> np.ndarray:
+    """Two (F, H, W, 3) uint8 videos as one, left | white gap | right (the shorter one holds
+    its last frame)."""
+    n = max(len(left), len(right))
+
+    def padded(v: np.ndarray) -> np.ndarray:
+        return np.concatenate([v, np.repeat(v[-1:], n - len(v), axis=0)]) if len(v) < n else v
+
+    a, b = padded(left), padded(right)
+    h = max(a.shape[1], b.shape[1])
+    a = np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0), (0, 0)), constant_values=255)
+    b = np.pad(b, ((0, 0), (0, h - b.shape[1]), (0, 0), (0, 0)), constant_values=255)
+    spacer = np.full((n, h, gap, 3), 255, np.uint8)
+    return np.concatenate([a, spacer, b], axis=2)
+
+
+def video_formats() -> tuple[str, ...]:
+    """What write_video can write here: "gif" always (imageio with Pillow), "mp4" when
+    imageio-ffmpeg is installed."""
+    import importlib.util
+
+    return ("gif", "mp4") if importlib.util.find_spec("imageio_ffmpeg") else ("gif",)
+
+
+MP4_HINT = "MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); GIF works without it."
+
+
+def write_video(frames: np.ndarray, path: str | Path, fps: float = 30) -> Path:
     """Write (F, H, W, 3) uint8 frames as a video: .mp4 needs imageio-ffmpeg; .gif always works
     (Pillow)."""
     import imageio.v3 as iio
@@ -398,6 +443,8 @@ def write_video(frames: np.ndarray, path: str | Path, fps: int = 30) -> Path:
     if path.suffix.lower() == ".gif":
         iio.imwrite(path, frames, duration=1000 / fps, loop=0)
         return path
+    if path.suffix.lower() == ".mp4" and "mp4" not in video_formats():
+        raise RuntimeError(f"cannot write {path.name}: {MP4_HINT}")
     try:
         iio.imwrite(path, frames, fps=fps)
     except Exception as e:  # noqa: BLE001  (imageio: plugin-specific error types)
