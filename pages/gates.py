@@ -5,7 +5,7 @@ import streamlit as st
 
 from cfohlr.analysis import figures, gates
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, checkpoints, session
+from workbench import cached, checkpoints, links, session
 from workbench.exports import chart, stem, table
 
 st.title("Expert gates")
@@ -79,3 +79,10 @@ if cf is not None:
           key="gates-cf")
     chart(figures.counterfactual_figure(cf), stem(folder, "gates", "counterfactual", category),
           key="gates-cf-chart")
+# The same goal under both instructions, played side by side in one 3-D scene.
+if st.button("Replay side by side in 3-D", icon=":material/play_circle:",
+             disabled=" ".join(edited.split()) == " ".join(original.split()),
+             help="Opens the Replay page on the first goal of the split, recorded under its own "
+                  "and under the edited instruction, both in one scene"):
+    links.open_replay(links.ReplayLink(split, category, 0, instruction=edited,
+                                       side_by_side=True))

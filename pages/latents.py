@@ -1,13 +1,16 @@
 """Latent space: t-SNE / PCA of the task latents z_t, by category and by instance."""
 
+from functools import partial
+
 import streamlit as st
 
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, session
+from workbench import cached, links, session
 from workbench.exports import chart, stem, table
 
 st.title("Latent space")
 folder = session.require_checkpoint()
+links.follow()
 st.caption("z_t is the posterior mean of the task encoder after t transitions of a meta-episode "
            "(both rollouts). The holistic view colours every category's points and marks their "
            "centroids; the local view shows one category by instance. Separation is the "
@@ -64,12 +67,30 @@ m2.metric("Silhouette by instance (mean)", cached.fmt_score(scores["instance_mea
           help="Local separation within each category")
 m3.metric("Points", f"{scores['n_points']:,}", help=f"{len(latent.task_ids)} meta-episodes")
 
+
+
+def _clicked(key: str, split: str, horizon: int, deterministic: bool) -> None:
+    # A click selects one point: open the Replay page at that task and frame (the page
+    # switches at the top of the next run; a callback may not switch pages itself).
+    points = st.session_state[key].selection.points
+    link = links.from_point(points[0], split, horizon, deterministic) if points else None
+    if link is not None:
+        st.session_state[links.LINK_KEY] = link
+
+
+episode = (latent.split, latent.horizon, request.deterministic)
+
+
 st.subheader("Holistic view: all categories")
+st.caption("Click a point to replay its meta-episode at that frame (Replay page).")
 chart(cached.holistic_figure(latent, method, stride), stem(folder, "latents", "holistic", method),
-      key="latents-holistic")
+      key="latents-holistic", on_select=partial(_clicked, "chart-latents-holistic", *episode),
+      selection_mode="points")
 st.subheader(f"Local view: {category} by instance")
 chart(cached.local_figure(latent, category, method, stride),
-      stem(folder, "latents", "local", category, method), key="latents-local")
+      stem(folder, "latents", "local", category, method), key="latents-local",
+      on_select=partial(_clicked, "chart-latents-local", *episode),
+      selection_mode="points")
 with st.expander("Separation by instance, per category"):
     table({c: cached.fmt_score(v) for c, v in scores["instance"].items()},
           stem(folder, "latents", "silhouette", "instance"), key="latents-scores")

@@ -1,12 +1,14 @@
 """Replay: record a meta-episode headlessly and play it in a 3-D viser scene next to its reward,
-success and z_t.
+success, z_t and gate weights; with an edited instruction, its counterfactual beside the original
+in the same scene; export as a GIF or MP4. A click on a latent point (Latent space) or a
+counterfactual (Expert gates) opens this page on that task and frame (workbench.links).
 
-The page's layout is the same on every run, whatever is chosen: title, controls, the 3-D
-scene, then two columns (player | chart). The player is a timed fragment; Streamlit writes
-a fragment's output at the place it had in the run that drew it, so a run that left that place
-out (a task not recorded yet, a changed checkpoint) made the next timed update write into a
-place that no longer existed, and the browser blanked the page ("Bad delta path index",
-"Cannot set a node at a delta path"). Nothing below stops the script before the player.
+The page's layout is the same on every run, whatever is chosen: title, controls, the 3-D scene,
+then two columns (player, gate weights | chart, video export). The player is a timed fragment;
+Streamlit writes a fragment's output at the place it had in the run that drew it, so a run that
+left that place out (a task not recorded yet, a changed checkpoint) made the next timed update
+write into a place that no longer existed, and the browser blanked the page ("Bad delta path
+index", "Cannot set a node at a delta path"). Nothing below stops the script before the player.
 """
 
 from __future__ import annotations
@@ -15,14 +17,31 @@ from pathlib import Path
 
 import streamlit as st
 
+from cfohlr.analysis.replay import MP4_HINT, RenderUnavailableError, video_formats
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, checkpoints, exports, recordings, session
+from workbench import cached, checkpoints, exports, links, recordings, session
 
 # (Comments, not docstrings: Streamlit's magic would print a bare string in a page script.)
 FRAME = "frame"  # the seek slider's key and the URL's ?frame= (a reload reopens the frame)
 SHOWN = "replay-shown"  # cache file of the recording shown (None: the request is not recorded)
 CHART_FRAME = "replay-chart-frame"  # the frame the chart's cursor was drawn at
 SLIDER_N = "replay-slider-n"  # the seek slider's generation (see player)
+PENDING = "replay-pending-frame"  # a link's frame, shown once its recording is
+AUTO = "replay-auto-record"  # a link records what it names without a press of Record
+PAIR = "replay-pair"  # the toggle: the edited instruction's episode beside the own one's
+
+# A link (a latent point, a counterfactual) sets the widgets before they are drawn.
+link = links.take()
+if link is not None:
+    st.session_state.update({"split": link.split, "task": link.category,
+                             "instance": link.instance, "replay-det": link.deterministic,
+                             PAIR: link.side_by_side, PENDING: link.frame, AUTO: True})
+    for key in [k for k in st.session_state if str(k).startswith("replay-horizon-")]:
+        del st.session_state[key]  # the link's episode has the checkpoint's full horizon
+    if link.instruction is None:
+        st.session_state.pop(f"replay-instr-{link.category}", None)
+    else:
+        st.session_state[f"replay-instr-{link.category}"] = link.instruction
 
 st.title("Replay")
 top = st.container()
@@ -32,12 +51,13 @@ view = st.container()
 left, right = st.columns([1, 1], gap="medium")
 
 
-def _choose() -> tuple[recordings.ReplayRequest | None, object | None, Path | None]:
-    """The controls; returns the request, its recording (None: not recorded yet) and its file."""
+def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
+    """The controls; returns the requests (the own instruction's first when side by side),
+    their recordings (None: not recorded yet) and their cache files."""
     folder = session.selected()
     if folder is None:
         session.no_checkpoint()
-        return None, None, None
+        return [], [], []
     ck = session.load(folder)
     classes = cached.task_classes(folder)
     st.caption(f"Checkpoint **{checkpoints.label(folder)}** (change it in the sidebar)")
@@ -59,54 +79,82 @@ def _choose() -> tuple[recordings.ReplayRequest | None, object | None, Path | No
     horizon = c2.number_input("Steps per rollout", min(10, H), H, H, step=10,
                               key=f"replay-horizon-{H}")
     deterministic = c3.toggle("Mean action", True, key="replay-det")
-    request = recordings.ReplayRequest(f"{split}:{category}/{int(instance)}",
-                                       None if text == own else text, deterministic, int(horizon))
+    edited = ck.cfg.use_language and " ".join(text.split()) != " ".join(own.split())
+    pair = c1.toggle("Side by side with the own instruction", key=PAIR, disabled=not edited,
+                     help="Record the episode under the edited instruction and under the task's "
+                          "own, and play both in one scene (the edited one offset along x)")
+    task = f"{split}:{category}/{int(instance)}"
+    request = recordings.ReplayRequest(task, text if edited else None, deterministic,
+                                       int(horizon))
+    requests = [recordings.ReplayRequest(task, None, deterministic, int(horizon)), request] \
+        if edited and pair else [request]
     try:
-        file = recordings.cache_file(ck, request)
-        rec = cached.recording(file)
-        pressed = st.button("Record" if rec is None else "Record again",
-                            type="primary" if rec is None else "secondary",
-                            help="Runs the meta-episode headlessly (cached on disk)")
+        files = [recordings.cache_file(ck, r) for r in requests]
+        recs = [cached.recording(f) for f in files]
+        missing = any(r is None for r in recs)
+        auto = missing and st.session_state.pop(AUTO, False)  # recorded below, in this run
+        pressed = st.button("Record" if missing and not auto else "Record again",
+                            type="primary" if missing and not auto else "secondary",
+                            help="Runs the meta-episode headlessly (cached on disk)"
+                                 + ("; both instructions" if len(requests) > 1 else ""))
         busy = st.container()  # always here, so the layout does not move when it fills
-        if pressed:
-            file.unlink(missing_ok=True)
-            with busy, session.progress_box(f"Recording {request.task}") as progress:
-                recordings.record(ck, request, progress)
-            rec = cached.recording(file)
+        if pressed or auto:
+            for r, f, rec in zip(requests, files, recs):
+                if rec is not None and not pressed:
+                    continue  # a link records only what is missing
+                f.unlink(missing_ok=True)
+                with busy, session.progress_box(f"Recording {r.task}"
+                                                + (f" with: {r.instruction}" if r.instruction
+                                                   else "")) as progress:
+                    recordings.record(ck, r, progress)
+            recs = [cached.recording(f) for f in files]
+        st.session_state.pop(AUTO, None)
     except TaskSelectionError as e:
         st.error(str(e))
-        return None, None, None
-    return request, rec, file
+        return [], [], []
+    return requests, recs, files
 
 
 with top:
-    request, rec, file = _choose()
+    requests, recs, files = _choose()
+rec = recs[0] if recs and all(r is not None for r in recs) else None
+other = recs[1] if rec is not None and len(recs) > 1 else None
 
 scene = session.replay_scene()
-if rec is None or file is None:
+if rec is None:
     scene.unload()
     st.session_state[SHOWN] = None
 else:
     first = st.session_state.get(SHOWN, "unset") == "unset"
-    if scene.load(rec, key=str(file)):
+    key = "|".join(str(f) for f in files)
+    pending = st.session_state.pop(PENDING, None)
+    if scene.load(rec, key=key, other=other):
         # A new recording starts at frame 0; the session's first one at the URL's frame.
         wanted = st.query_params.get(FRAME, "0") if first else "0"
         scene.seek(int(wanted) if wanted.isdigit() else 0)
-    st.session_state[SHOWN] = str(file)
+    if pending is not None:  # a link's frame, also when its recording was shown already
+        scene.pause()
+        scene.seek(int(pending))
+    st.session_state[SHOWN] = key
 
 with view:
     if rec is None:
-        if request is not None:
+        if requests:
             st.info("Press **Record** to run this meta-episode (one task, both rollouts) and "
-                    "replay it.")
+                    "replay it" + (" under both instructions." if len(requests) > 1 else "."))
     else:
-        summary = cached.recording_summary(rec)
-        st.caption(" · ".join(f"{k}: success {v['success']:.0f}, return {v['return']:.1f}"
-                              for k, v in summary.items())
-                   + f" · _{rec.meta.get('instruction', '')}_")
+        shown = [("", rec)] if other is None else [("Own instruction: ", rec),
+                                                   ("Edited instruction: ", other)]
+        for head, r in shown:
+            summary = cached.recording_summary(r)
+            st.caption(head + " · ".join(f"{k}: success {v['success']:.0f}, return "
+                                         f"{v['return']:.1f}" for k, v in summary.items())
+                       + f" · _{r.meta.get('instruction', '')}_")
         st.iframe(scene.url, height=460)
         st.caption(f"3-D scene of this browser session, served by viser at {scene.url} (drag: "
-                   "orbit; its panel, minimised at the top, has the same controls).")
+                   "orbit; its panel, minimised at the top, has the same controls)"
+                   + ("; the own instruction's episode on the left, the edited one's offset "
+                      "along +x on the right." if other is not None else "."))
 
 
 def _seek(key: str) -> None:
@@ -161,6 +209,12 @@ def player() -> None:
         m[2].metric("Step", r["step"])
         m[3].metric("Reward", f"{r['reward']:.2f}", help=f"{r['reward']:.4f}")
         m[4].metric("Success", f"{r['success']:.0f}")
+        st.caption("z_t = (" + ", ".join(f"{v:+.2f}" for v in r["z"]) + ")")
+        if "other" in r:
+            o = r["other"]
+            st.caption(f"Edited instruction: reward {o['reward']:.2f}, success "
+                       f"{o['success']:.0f}, z_t = (" + ", ".join(f"{v:+.2f}" for v in o["z"])
+                       + ")")
     n = scene.n_clients()
     st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
     # The chart is drawn by the full page (not here, every 0.5 s): when playback has stopped
@@ -169,13 +223,47 @@ def player() -> None:
         st.rerun(scope="app")
 
 
+def _video(folder: Path) -> None:
+    """Export the shown recording(s) as a GIF or MP4, rendered offscreen by MuJoCo."""
+    formats = video_formats()
+    c1, c2, c3 = st.columns([1, 2, 1], vertical_alignment="bottom")
+    fmt = c1.radio("Format", formats, horizontal=True, key="replay-video-fmt",
+                   format_func=str.upper)
+    every = c2.select_slider("Frames", [1, 2, 4, 8], value=4, key="replay-video-every",
+                             format_func=lambda n: "all" if n == 1 else f"every {n}th",
+                             help="Rendering takes about 0.2 s a frame without a GPU")
+    if "mp4" not in formats:
+        st.caption(MP4_HINT)
+    ck = session.load(folder)
+    name = exports.stem(folder, "replay", requests[-1].task,
+                        "side-by-side" if other is not None else "")
+    file = recordings.video_file(ck, requests, fmt, every)
+    if not file.exists() and c3.button("Render video", key="replay-video-render"):
+        try:
+            with session.progress_box("Rendering the video") as progress:
+                recordings.render_video(ck, requests, fmt, every, progress)
+        except (RenderUnavailableError, RuntimeError) as e:
+            st.error(str(e))
+    if file.exists():
+        exports.file_button(file, f"{name}.{fmt}", key="replay-video", container=c3)
+
+
 with left:
     # Set before the player runs: in this full run it must not ask for another one.
     cursor = st.session_state[CHART_FRAME] = scene.frame
     player()
+    if rec is not None:
+        gates_fig = cached.gate_figure(files)
+        if gates_fig is None:
+            st.caption("This variant has no expert gate (no instruction is read).")
+        else:
+            exports.chart(gates_fig, exports.stem(session.selected(), "replay", "gates",
+                                                  requests[-1].task), key="replay-gates")
 with right:
-    if rec is not None and file is not None and request is not None:
-        base = cached.episode_figure(str(file), file.stat().st_mtime)
+    if rec is not None:
+        base = cached.replay_figure(files)
         st.plotly_chart(cached.with_cursor(base, cursor), key="replay-episode")
-        exports.export_buttons(base, exports.stem(session.selected(), "episode", request.task),
-                               key="replay-episode")
+        exports.export_buttons(base, exports.stem(session.selected(), "episode",
+                                                  requests[-1].task), key="replay-episode")
+        with st.expander("Export as video (GIF or MP4)"):
+            _video(session.selected())

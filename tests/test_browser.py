@@ -296,6 +296,54 @@ def test_latent_views_draw(page: sync_api.Page, server: str) -> None:
     _doc_shot(page, "latents")
 
 
+def test_a_latent_point_opens_the_replay_at_its_task_and_frame(page: sync_api.Page,
+                                                               server: str) -> None:
+    """Click a point of the holistic t-SNE: the Replay page opens on that task and instance,
+    records the meta-episode and shows the frame of the point's time step."""
+    from cfohlr.analysis.replay import frame_of_transition
+
+    _open(page, server, "overview")
+    _pick(page, "smoke-a-s0")
+    _go(page, "latents")
+    page.get_by_role("button", name="Collect and show").click()
+    page.get_by_text("Silhouette by category").wait_for(timeout=150_000)
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('.js-plotly-plot')].some(g => g._fullData && "
+        "(g.layout.title.text || '').includes('Task latents by category'))")
+    _charts_drawn(page)
+    # The points are drawn with WebGL (no DOM node each): find the screen position of the
+    # point farthest from its neighbours (a click picks the nearest point), and what it names
+    # (_fullData: x and y decoded from the figure's typed arrays).
+    found = page.evaluate(
+        "() => { const gd = [...document.querySelectorAll('.js-plotly-plot')].find(g => "
+        "(g.layout.title.text || '').includes('Task latents by category'));"
+        " gd.scrollIntoView(); const r = gd.getBoundingClientRect();"
+        " const xa = gd._fullLayout.xaxis, ya = gd._fullLayout.yaxis; const pts = [];"
+        " gd._fullData.forEach(tr => (tr.customdata || []).forEach((d, i) => { if (d) pts.push({"
+        " task: d[0], t: d[1], x: r.left + xa._offset + xa.l2p(tr.x[i]),"
+        " y: r.top + ya._offset + ya.l2p(tr.y[i])}) }));"
+        " let best = null, far = -1; for (const p of pts) { let near = Infinity;"
+        " for (const q of pts) if (q !== p) near = Math.min(near, Math.hypot(p.x - q.x, p.y - q.y));"
+        " if (near > far) { far = near; best = p; } } return best }")
+    assert found, "no point with customdata in the holistic view"
+    page.mouse.move(found["x"], found["y"])
+    page.wait_for_timeout(500)  # the hover label first, as a user's pointer does
+    page.mouse.click(found["x"], found["y"])
+    page.get_by_role("heading", name="Replay").first.wait_for()
+    page.get_by_text("1 viewer connected").wait_for(timeout=150_000)  # recorded on arrival
+    _settled(page)
+    _no_exception(page)
+    category, _, instance = found["task"].rpartition("/")
+    frame = frame_of_transition(found["t"], 40)
+    query = urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query)
+    assert urllib.parse.urlsplit(page.url).path.endswith("/replay")
+    assert query.get("task", ["reach-v3"]) == [category]
+    assert query.get("instance", ["0"]) == [instance]
+    page.wait_for_function(f"() => new URL(location.href).searchParams.get('frame') == '{frame}'")
+    assert _frame_shown(page) == frame
+    _shot(page, "latents_point_to_replay")
+
+
 def _total_variation(page: sync_api.Page) -> str:
     box = page.locator("[data-testid='stMetric']").filter(has_text="Total variation")
     return box.locator("[data-testid='stMetricValue']").inner_text()
@@ -319,6 +367,37 @@ def test_typing_an_instruction_changes_the_gate_chart(page: sync_api.Page, serve
     _shot(page, "gates_edited")
     page.get_by_role("heading", name="Edit an instruction").scroll_into_view_if_needed()
     _doc_shot(page, "gates")
+
+
+def test_a_counterfactual_replays_side_by_side(page: sync_api.Page, server: str) -> None:
+    """Expert gates: edit the instruction, then "Replay side by side in 3-D" records both
+    episodes and plays them in one scene, with the gate weights of both beside it."""
+    _open(page, server, "overview")
+    _pick(page, "smoke-b-s0")
+    _go(page, "gates")
+    box = page.get_by_label("Instruction (press Enter to update)")
+    box.fill("open the door")
+    box.press("Enter")
+    _settled(page)
+    page.get_by_role("button", name="Replay side by side in 3-D").click()
+    page.get_by_role("heading", name="Replay").first.wait_for()
+    page.get_by_text("1 viewer connected").wait_for(timeout=150_000)
+    page.get_by_text("Edited instruction:").first.wait_for()
+    _settled(page)
+    _no_exception(page)
+    page.get_by_text("own vs edited instruction").first.wait_for()  # the gate bars of both
+    frame = page.frame_locator("iframe[src*='127.0.0.1']").first
+    frame.locator("canvas").first.wait_for(state="visible")
+    page.wait_for_timeout(1500)  # the scene's meshes and labels arrive over its websocket
+    notice = frame.locator("#webgl-software-rendering .mantine-Notification-closeButton")
+    if notice.count():
+        notice.first.click()
+        page.wait_for_timeout(500)
+    _shot(page, "replay_side_by_side")
+    # The picture: both scenes, the player and the charts beside it.
+    page.locator("iframe[src*='127.0.0.1']").first.evaluate(
+        "f => f.scrollIntoView({block: 'start'})")
+    _doc_shot(page, "replay-side-by-side", height=1250)
 
 
 def _frame_shown(page: sync_api.Page) -> int:

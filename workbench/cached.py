@@ -144,21 +144,28 @@ _T_IN_HOVER = re.compile(r"t=(\d+)")
 
 def _with_rollouts(fig: go.Figure, horizon: int) -> go.Figure:
     # The core's hover says "task t=STEP"; the page also promises the rollout and its step.
+    # Each point also gets customdata [task_id, t]: a click on it opens the Replay page there
+    # (links.from_point), and the selection event carries customdata.
     for trace in fig.data:
         if trace.text is None:
             continue
-        texts = []
+        texts, data = [], []
         for text in trace.text:
             m = _T_IN_HOVER.search(str(text))
             if m is None or "rollout" in str(text):
                 texts.append(text)
+                data.append(None)
                 continue
             t = int(m.group(1))
             k = (t - 1) // horizon + 1 if t > 0 else 1
             step = t - (k - 1) * horizon
-            task, _, inst = str(text).split(" ")[0].rpartition("/")
+            task_id = str(text).split(" ")[0]
+            task, _, inst = task_id.rpartition("/")
             texts.append(f"{task} instance {inst}<br>t={t}: rollout {k}, step {step}")
+            data.append([task_id, t])
         trace.text = texts
+        if any(d is not None for d in data):
+            trace.customdata = data
     return fig
 
 
@@ -276,11 +283,25 @@ def recording(file: Path) -> Recording | None:
 
 # Shared, not copied (with_cursor copies): st.cache_data would unpickle a copy at every rerun.
 @st.cache_resource(max_entries=8, show_spinner=False)
-def episode_figure(file: str, mtime: float) -> go.Figure:
-    """Reward, success and z_t along a recording (rollout boundaries dashed)."""
+def _replay_figures(files: tuple[str, ...], mtimes: tuple[float, ...]
+                    ) -> tuple[go.Figure, go.Figure | None]:
+    from cfohlr.analysis import replay_figures
     from cfohlr.analysis.replay import load_recording
 
-    return figures.episode_figure(load_recording(file))
+    recs = [load_recording(f) for f in files]
+    other = recs[1] if len(recs) > 1 else None
+    return (replay_figures.replay_figure(recs[0], other),
+            replay_figures.gate_figure(recs[0], other))
+
+
+def replay_figure(files: list[Path]) -> go.Figure:
+    """Reward, success and z_t along a recording, and its counterfactual's (files[1]) dotted."""
+    return _replay_figures(tuple(str(f) for f in files), tuple(_mtime(f) for f in files))[0]
+
+
+def gate_figure(files: list[Path]) -> go.Figure | None:
+    """Gate weights of a recording, beside its counterfactual's; None without a gate."""
+    return _replay_figures(tuple(str(f) for f in files), tuple(_mtime(f) for f in files))[1]
 
 
 def with_cursor(fig: go.Figure, frame: int) -> go.Figure:

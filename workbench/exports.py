@@ -20,7 +20,8 @@ import streamlit as st
 from cfohlr.analysis import export
 
 MIME = {"png": "image/png", "svg": "image/svg+xml", "pdf": "application/pdf",
-        "html": "text/html", "csv": "text/csv", "tex": "application/x-tex"}
+        "html": "text/html", "csv": "text/csv", "tex": "application/x-tex",
+        "gif": "image/gif", "mp4": "video/mp4"}
 
 
 def figure_bytes(fig: go.Figure, fmt: str) -> bytes:
@@ -114,3 +115,13 @@ def table(rows: Any, name: str, key: str | None = None, *, dataframe: bool = Fal
                             file_name=f"{base}.{fmt}", mime=MIME[fmt],
                             key=f"export-table-{key}-{fmt}", on_click="ignore", type="tertiary",
                             icon=":material/download:")
+
+
+def file_button(path: Path, name: str, key: str, container: Any = None) -> None:
+    """A download button for a file made already (a rendered video), named `name`; read when
+    clicked."""
+    fmt = Path(name).suffix.lstrip(".").lower()
+    (container or st).download_button(
+        fmt.upper(), data=lambda: Path(path).read_bytes(), file_name=_slug(name),
+        mime=MIME.get(fmt, "application/octet-stream"), key=f"export-{key}-{fmt}",
+        on_click="ignore", type="tertiary", icon=":material/download:")

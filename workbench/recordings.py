@@ -7,6 +7,7 @@ latent cache by the checkpoint's identity and the request).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import gates, latents, replay
 from cfohlr.rollout import find_task, open_sampler
 from workbench.progress import Progress, counting
+from workbench.replay_scene import BASE_FPS
 
 
 @dataclass(frozen=True)
@@ -63,12 +65,21 @@ def cached_recording(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> replay.R
 def record(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | None = None
            ) -> tuple[replay.Recording, Path]:
     """Record the request's meta-episode (or load it from the cache); returns it and its file."""
-    from cfohlr.tasks import load_benchmark
-
     file = cache_file(ck, request)
     hit = cached_recording(ck, request)
     if hit is not None:
         return hit, file
+    rec = _run(ck, request, progress)
+    file.parent.mkdir(exist_ok=True)
+    rec.save(file)
+    return rec, file
+
+
+def _run(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | None,
+         render: tuple[int, int] | None = None, render_every: int = 1) -> replay.Recording:
+    """Run the request's meta-episode through cfohlr.analysis.replay.record (not cached)."""
+    from cfohlr.tasks import load_benchmark
+
     spec = find_task(load_benchmark(ck.cfg.env), request.task)
     original, text = _instruction(ck, request)
     instr = None
@@ -81,11 +92,51 @@ def record(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | 
     rec = replay.record(
         counted.agent, spec, instr=instr, obs_rms=ck.obs_rms if ck.cfg.ppo.norm_obs else None,
         horizon=H, n_roll=n_roll, deterministic=request.deterministic, seed=request.seed,
+        render=render, render_every=render_every,
         meta={"variant": ck.cfg.variant, "checkpoint": str(ck.path),
               "env_steps": ck.meta.get("env_steps"), "instruction": text,
               "original_instruction": original},
         sampler_factory=lambda: open_sampler(ck.cfg, 1, n_envs=1, n_workers=0, horizon=H,
                                              seed=request.seed))
+    return rec
+
+
+# ------------------------------------------------------------------------------ videos
+
+VIDEO_SIZE = (240, 320)
+"""(height, width) of each recording's picture in an exported video."""
+
+
+def video_file(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt: str,
+               every: int) -> Path:
+    """Where the video of these recordings (one, or a pair side by side) is cached."""
+    names = "+".join(cache_file(ck, r).stem.removeprefix("replay-") for r in requests)
+    return Path(ck.path) / latents.CACHE_DIR / f"video-{names}-{every}.{fmt}"
+
+
+def render_video(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt: str = "gif",
+                 every: int = 4, progress: Progress | None = None) -> Path:
+    """The requests' meta-episodes as a GIF or MP4 (two side by side: original | edited),
+    every `every`-th frame at the replay's speed-1 pace; cached beside the checkpoint.
+
+    MuJoCo's offscreen renderer needs the recorded state, not just the geom poses the
+    recording keeps, so each meta-episode is run again with rendering (the same request, so
+    the same episode: same seed, same actions when deterministic).
+    """
+    if fmt not in replay.video_formats():
+        raise RuntimeError(replay.MP4_HINT if fmt == "mp4" else f"unknown video format {fmt!r}")
+    file = video_file(ck, requests, fmt, every)
+    if file.exists():
+        return file
+    clips = []
+    for i, request in enumerate(requests):
+        # Each run reports its own 0..1; the bar shows the whole export.
+        part = None if progress is None else (
+            lambda f, i=i: progress((i + f) / len(requests)))
+        clips.append(_run(ck, request, part, render=VIDEO_SIZE, render_every=every).frames)
+    frames = clips[0] if len(clips) == 1 else replay.side_by_side(clips[0], clips[1])
     file.parent.mkdir(exist_ok=True)
-    rec.save(file)
-    return rec, file
+    tmp = file.with_name(f".{file.stem}.tmp{file.suffix}")
+    replay.write_video(frames, tmp, fps=BASE_FPS / every)
+    tmp.replace(file)
+    return file

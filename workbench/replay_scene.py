@@ -6,6 +6,11 @@ the recording's MuJoCo model once (meshes from the model, primitives built here 
 frame) and per frame only moves the geoms that move. The playback controls (play/pause,
 timeline, speed) live both in the viser panel (minimised, so it does not cover the scene) and on
 the Streamlit page; both drive the same state here, so they stay in sync.
+
+A counterfactual (the same task under an edited instruction) is shown in the same scene as a
+second arm, table and objects beside the original, offset along x (`load(..., other=)`): one
+playback clock moves both, one camera orbits both, and each session keeps one server (two
+scenes would need two iframes kept in step and twice the ports).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import threading
 import time
 import weakref
 from collections import OrderedDict
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -104,12 +110,11 @@ class ReplayScene:
         self.frame = 0
         self.playing = False
         self.speed = 1.0
-        self._handles: list[tuple[int, Any]] = []
-        self._site_handles: list[tuple[int, Any]] = []
+        self.other: Recording | None = None
+        """The counterfactual drawn beside the recording, if any."""
+        self._layers: list[_Layer] = []
         self._nodes: list[Any] = []
         """Every scene node of the shown recording (removed before the next is drawn)."""
-        self._pos: np.ndarray | None = None
-        self._quat: np.ndarray | None = None
         self._gui: dict[str, Any] = {}
         self._updating_gui = False
         self._stop = threading.Event()
@@ -137,15 +142,25 @@ class ReplayScene:
     def closed(self) -> bool:
         return self._stop.is_set()
 
-    def load(self, rec: Recording, key: str) -> bool:
-        """Show `rec`; False (and nothing done) when the recording with this key is shown."""
+    def load(self, rec: Recording, key: str, other: Recording | None = None,
+             labels: tuple[str, str] = ("own instruction", "edited instruction")) -> bool:
+        """Show `rec` (and `other` beside it, offset along +x, labelled); False (and nothing
+        done) when what this key names is shown."""
         with self._lock:
             if key == self.key:
                 return False
             self.playing = False
             self._clear()
-            self.recording, self.key = rec, key
-            self._build_scene(rec)
+            self.recording, self.other, self.key = rec, other, key
+            self._layers = [self._build_layer(rec, "/a", np.zeros(3))]
+            if other is not None:
+                offset = np.array([pair_offset(rec, other), 0.0, 0.0])
+                self._layers.append(self._build_layer(other, "/b", offset))
+                for layer, text in zip(self._layers, labels):
+                    self._nodes.append(self.server.scene.add_label(
+                        f"{layer.prefix}/label", text, position=layer.label_at,
+                        anchor="bottom-center"))
+            self._aim()
             self._build_gui(rec)
             self.frame = 0
             self._apply(0)
@@ -158,7 +173,7 @@ class ReplayScene:
                 return
             self.playing = False
             self._clear()
-            self.recording, self.key, self.frame = None, None, 0
+            self.recording, self.other, self.key, self.frame = None, None, None, 0
             self._placeholder()
 
     def seek(self, frame: int) -> None:
@@ -188,14 +203,21 @@ class ReplayScene:
             self._sync_gui()
 
     def readout(self) -> dict[str, Any]:
-        """Where playback is: frame, rollout, step, reward, success, z."""
+        """Where playback is: frame, rollout, step, reward, success, z (and under "other" the
+        counterfactual's reward, success and z at that frame)."""
         rec = self.recording
         if rec is None:
             return {}
         f = self.frame
-        return {"frame": f, "rollout": int(rec.rollout[f]) + 1, "step": int(rec.step[f]),
-                "reward": float(rec.reward[f]), "success": float(rec.success[f]),
-                "z": rec.z[f].tolist()}
+        out = {"frame": f, "rollout": int(rec.rollout[f]) + 1, "step": int(rec.step[f]),
+               "reward": float(rec.reward[f]), "success": float(rec.success[f]),
+               "z": rec.z[f].tolist()}
+        if self.other is not None:
+            g = min(f, self.other.n_frames - 1)
+            out["other"] = {"reward": float(self.other.reward[g]),
+                            "success": float(self.other.success[g]),
+                            "z": self.other.z[g].tolist()}
+        return out
 
     def close(self) -> None:
         """Stop playback and the server (idempotent)."""
@@ -214,21 +236,22 @@ class ReplayScene:
     def _clear(self) -> None:
         for h in self._nodes:
             h.remove()
-        self._nodes, self._handles, self._site_handles = [], [], []
+        self._nodes, self._layers = [], []
         for h in self._gui.values():
             h.remove()
         self._gui = {}
 
-    def _build_scene(self, rec: Recording) -> None:
+    def _build_layer(self, rec: Recording, prefix: str, offset: np.ndarray) -> _Layer:
+        """Draw one recording's geoms and sites under a frame at `offset` (world metres)."""
         g = rec.geometry
         scene = self.server.scene
-        self._pos = rec.geom_xpos
-        self._quat = mat_to_wxyz(rec.geom_xmat)
+        layer = _Layer(rec, prefix, offset, rec.geom_xpos, mat_to_wxyz(rec.geom_xmat))
+        self._nodes.append(scene.add_frame(prefix, show_axes=False, position=tuple(offset)))
         moving = np.ptp(rec.geom_xpos, axis=0).max(-1) > 1e-6
         moving |= np.ptp(rec.geom_xmat, axis=0).max(-1) > 1e-6
-        self._moving = moving
-        self._nodes.append(scene.add_grid("/floor_grid", width=2.0, height=2.0, cell_size=0.1,
-                                          plane="xy", position=(0.0, 0.5, 0.0005)))
+        self._nodes.append(scene.add_grid(f"{prefix}/floor_grid", width=2.0, height=2.0,
+                                          cell_size=0.1, plane="xy",
+                                          position=(0.0, 0.5, 0.0005)))
         for i, gtype in enumerate(g["geom_type"].tolist()):
             rgba = g["geom_rgba"][i]
             if g["geom_group"][i] > _VISUAL_GROUPS or rgba[3] <= 0.01:
@@ -244,13 +267,13 @@ class ReplayScene:
             if gtype == _MJ_PLANE:
                 colour = (225, 225, 225)  # Meta-World's floor is a texture; white hides the grid
             handle = scene.add_mesh_simple(
-                f"/geoms/{i}", verts, faces, color=colour,
+                f"{prefix}/geoms/{i}", verts, faces, color=colour,
                 opacity=None if rgba[3] >= 0.99 else float(rgba[3]),
-                position=tuple(self._pos[0, i].tolist()), wxyz=tuple(self._quat[0, i].tolist()),
+                position=tuple(layer.pos[0, i].tolist()), wxyz=tuple(layer.quat[0, i].tolist()),
                 side="double" if gtype == _MJ_PLANE else "front")
             self._nodes.append(handle)
             if moving[i]:
-                self._handles.append((i, handle))
+                layer.handles.append((i, handle))
         names = rec.meta.get("site_names", [])
         for s, rgba in enumerate(g["site_rgba"]):
             if rgba[3] <= 0.01:
@@ -258,15 +281,24 @@ class ReplayScene:
             radius = float(g["site_size"][s][0])
             name = names[s] if s < len(names) else f"site{s}"
             colour = tuple(int(c) for c in np.clip(rgba[:3] * 255, 0, 255))
-            handle = scene.add_icosphere(f"/sites/{name or s}", radius=max(radius, 0.005),
+            handle = scene.add_icosphere(f"{prefix}/sites/{name or s}", radius=max(radius, 0.005),
                                          color=colour, position=tuple(rec.site_xpos[0, s].tolist()))
             self._nodes.append(handle)
-            self._site_handles.append((s, handle))
-        hand = [i for i, b in enumerate(rec.meta.get("body_names", [])) if b == "hand"]
-        target = rec.geom_xpos[:, hand[0]].mean(0) if hand else np.array([0.0, 0.6, 0.1])
+            layer.site_handles.append((s, handle))
+        return layer
+
+    def _aim(self) -> None:
+        """Point the initial camera at the hand, from the table's corner; a pair from the
+        front, at the midpoint of both hands, far enough back to see both tables."""
+        targets = [layer.hand() + layer.offset for layer in self._layers]
+        target = np.mean(targets, axis=0)
+        if len(targets) == 1:
+            eye = target + np.array([1.1, -0.7, 0.7])
+        else:
+            spread = float(np.ptp([t[0] for t in targets]))
+            eye = target + np.array([0.0, -1.0 - 0.9 * spread, 0.6 + 0.4 * spread])
         self.server.initial_camera.look_at = tuple(float(v) for v in target)
-        self.server.initial_camera.position = tuple(float(v) for v in
-                                                    target + np.array([1.1, -0.7, 0.7]))
+        self.server.initial_camera.position = tuple(float(v) for v in eye)
 
     def _build_gui(self, rec: Recording) -> None:
         gui = self.server.gui
@@ -314,15 +346,16 @@ class ReplayScene:
             self._updating_gui = False
 
     def _apply(self, f: int) -> None:
-        rec = self.recording
-        if rec is None or self._pos is None or self._quat is None:
+        if self.recording is None or not self._layers:
             return
         with self.server.atomic():
-            for i, h in self._handles:
-                h.position = self._pos[f, i]
-                h.wxyz = self._quat[f, i]
-            for s, h in self._site_handles:
-                h.position = rec.site_xpos[f, s]
+            for layer in self._layers:
+                g = min(f, layer.rec.n_frames - 1)  # a shorter counterfactual holds its end
+                for i, h in layer.handles:
+                    h.position = layer.pos[g, i]
+                    h.wxyz = layer.quat[g, i]
+                for s, h in layer.site_handles:
+                    h.position = layer.rec.site_xpos[g, s]
         self._sync_gui()
 
     def _play_loop(self) -> None:
@@ -347,6 +380,42 @@ class ReplayScene:
                     self.playing = False
                 self.frame = nxt
                 self._apply(nxt)
+
+
+@dataclass
+class _Layer:
+    """One recording drawn in the scene: its node prefix, offset and the nodes that move."""
+
+    rec: Recording
+    prefix: str
+    offset: np.ndarray
+    pos: np.ndarray
+    """(F, G, 3) geom positions, in the layer's frame."""
+    quat: np.ndarray
+    """(F, G, 4) geom orientations, w x y z."""
+    handles: list[tuple[int, Any]] = field(default_factory=list)
+    site_handles: list[tuple[int, Any]] = field(default_factory=list)
+
+    def hand(self) -> np.ndarray:
+        """(3,) mean position of the gripper hand over the recording, in the layer's frame."""
+        hand = [i for i, b in enumerate(self.rec.meta.get("body_names", [])) if b == "hand"]
+        return self.rec.geom_xpos[:, hand[0]].mean(0) if hand else np.array([0.0, 0.6, 0.1])
+
+    label_at = (0.0, 0.6, 0.55)
+    """Where the layer's label floats (above its table), in the layer's frame."""
+
+
+def pair_offset(rec: Recording, other: Recording, margin: float = 0.25) -> float:
+    """How far along x the counterfactual is drawn from the original (metres): the x extent of
+    both scenes' visual geoms (their centres; Meta-World's tables span about 1.4 m), plus a
+    margin, so the two tables do not overlap."""
+    widths = []
+    for r in (rec, other):
+        g = r.geometry
+        visual = (g["geom_group"] <= _VISUAL_GROUPS) & (g["geom_type"] != _MJ_PLANE)
+        x = r.geom_xpos[0][visual, 0] if visual.any() else np.zeros(1)
+        widths.append(float(x.max() - x.min()))
+    return max(widths) + margin
 
 
 class ScenePool:
