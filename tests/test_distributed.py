@@ -23,6 +23,7 @@ from cfohlr.distributed import (
     init_ray,
     n_actors_for,
     open_collector,
+    workers_per_actor,
 )
 from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS
 from cfohlr.train import Trainer
@@ -35,10 +36,10 @@ except RayMissing:
 H = 10  # short rollouts: 2 * H steps per meta-episode
 
 
-def _smoke(backend: str, actors: int = 0, variant: str = "varibad"):
+def _smoke(backend: str, actors: int = 0, workers: int = 0, variant: str = "varibad"):
     base = preset("smoke")
     return dataclasses.replace(base, variant=variant, env=dataclasses.replace(
-        base.env, horizon=H, backend=backend, ray_actors=actors))
+        base.env, horizon=H, backend=backend, ray_actors=actors, n_workers=workers))
 
 
 @pytest.fixture(autouse=True)
@@ -50,12 +51,17 @@ def no_ray_left() -> Iterator[None]:
     assert not running, "a test left Ray running"
 
 
-def test_ray_collect_is_the_local_collect(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("actors", "workers", "blocks", "actor_workers"), [
+    (2, 0, [(0, 2), (2, 4)], 0),  # two actors stepping their envs in-process
+    (1, 2, [(0, 4)], 2),  # one actor stepping its envs in two sampler processes of its own
+])
+def test_ray_collect_is_the_local_collect(tmp_path: Path, actors: int, workers: int,
+                                          blocks: list[tuple[int, int]], actor_workers: int) -> None:
     local = Trainer(_smoke("local"), tmp_path / "local", quiet=True)
-    remote = Trainer(_smoke("ray", actors=2), tmp_path / "ray", quiet=True)
+    remote = Trainer(_smoke("ray", actors=actors, workers=workers), tmp_path / "ray", quiet=True)
     try:
         assert remote.remote.owns_ray  # RAY_ADDRESS unset: it started a Ray of its own
-        assert remote.remote.blocks == [(0, 2), (2, 4)]
+        assert remote.remote.blocks == blocks and remote.remote.n_workers == actor_workers
         remote.agent.load_state_dict(local.agent.state_dict())
         tasks = local.task_sampler.sample()
         torch.manual_seed(7)
@@ -71,7 +77,7 @@ def test_ray_collect_is_the_local_collect(tmp_path: Path) -> None:
         assert torch.equal(a.last_value, b.last_value)
         assert torch.equal(rng_local, torch.get_rng_state())
         stats = remote.remote.last
-        assert stats.actor_steps == [2 * H * 2, 2 * H * 2]
+        assert stats.actor_steps == [2 * H * (hi - lo) for lo, hi in blocks]
         assert stats.weights_bytes == sum(v.numel() * v.element_size()
                                           for v in [*remote.agent.state_dict().values(),
                                                     *remote.obs_rms.state_dict().values()])
@@ -142,6 +148,13 @@ def test_actor_counts_and_env_blocks() -> None:
         n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=5)), 16)
     with pytest.raises(ConfigError, match="has 2 CPUs"):
         n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=3)), 2)
+    # env.n_workers is shared among the actors; a share below 2 steps in the actor itself.
+    wide = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, n_envs=8, n_workers=8))
+    assert [workers_per_actor(wide, n) for n in (1, 2, 4, 8)] == [8, 4, 2, 0]
+    assert n_actors_for(dataclasses.replace(wide, env=dataclasses.replace(wide.env, ray_actors=2)),
+                        8) == 2
+    with pytest.raises(ConfigError, match="of 4 CPU"):
+        n_actors_for(dataclasses.replace(wide, env=dataclasses.replace(wide.env, ray_actors=2)), 6)
     assert env_blocks(5, 2) == [(0, 3), (3, 5)]
     with pytest.raises(ValueError):
         env_blocks(2, 3)

@@ -17,7 +17,8 @@ from cfohlr.distributed.collector import (
     init_ray,
     n_actors_for,
     open_collector,
+    workers_per_actor,
 )
 
 __all__ = ["RayCollector", "RayMissing", "RolloutWorkerError", "env_blocks", "import_ray",
-           "init_ray", "n_actors_for", "open_collector"]
+           "init_ray", "n_actors_for", "open_collector", "workers_per_actor"]

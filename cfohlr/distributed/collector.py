@@ -45,6 +45,9 @@ INSTALL_HINT = "pip install -e '.[distributed]'"
 # address for every port it opens (its default is the machine's reachable IP, for clusters).
 _LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
+# Read by the raylet it starts: the niceness of Ray's worker processes.
+_NICENESS = "RAY_worker_niceness"
+
 STORAGE_FIELDS = tuple(f.name for f in dataclasses.fields(MetaEpisodeStorage) if f.name != "step")
 """The (T, B, ...) tensors of MetaEpisodeStorage, the ones an actor returns."""
 
@@ -85,8 +88,8 @@ def local_cpus() -> int:
 
 def init_ray(num_cpus: int | None = None) -> bool:
     """Join the cluster RAY_ADDRESS names, or start a Ray on this machine alone (num_cpus
-    default: the CPUs this process may use; no dashboard; ports on 127.0.0.1; actor output in
-    Ray's session logs, not on this terminal). Returns True when this call started or joined
+    default: the CPUs this process may use; no dashboard; ports on 127.0.0.1; workers at nice 0;
+    actor output in Ray's session logs, not on this terminal). Returns True when this call started or joined
     Ray (the caller shuts it down), False when Ray was already initialised in this process."""
     ray = import_ray()
     if ray.is_initialized():
@@ -96,9 +99,27 @@ def init_ray(num_cpus: int | None = None) -> bool:
     if address:
         ray.init(address=address, **common)
     else:
+        # Ray starts its workers at nice 15 by default: on a machine shared with anything else
+        # (the learner, other runs) the rollout actors then got a third of the CPU a process
+        # gets (docs/distributed.md); they are this run's main work, so they run at nice 0.
+        os.environ.setdefault(_NICENESS, "0")
         ray.init(address="local", num_cpus=num_cpus or local_cpus(), include_dashboard=False,
                  _node_ip_address="127.0.0.1", **common)
     return True
+
+
+def cpu_seconds(pids: Sequence[int]) -> float:
+    """User + system CPU time so far of other processes (e.g. sampler workers; Linux /proc, 0
+    elsewhere)."""
+    total = 0.0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def env_blocks(n_envs: int, n_blocks: int) -> list[tuple[int, int]]:
@@ -164,8 +185,10 @@ class _AsInLearnerBatch:
                                                 self._pad(reward), self._pad(hidden))
         return self._rows(feat), self._rows(hidden)
 
-    def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False
-            ) -> tuple[Tensor, Tensor, Tensor]:
+    def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False,
+            noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        # The learner's draw for step t, whatever the loop offers (it draws none of its own for
+        # an actor's in-process sampler, which steps lock-step).
         eps = self._noise[self._t]
         self._t += 1
         out = self._agent.act(self._pad(obs), self._pad(feat), self._pad(instr),
@@ -177,19 +200,20 @@ class _AsInLearnerBatch:
 
 
 class RolloutWorker:
-    """A Ray actor (one CPU): b envs stepped in its own process (Sampler with n_workers=0) and a
-    CPU copy of the acting agent, loaded with the learner's weights at every collect."""
+    """A Ray actor: b envs and a CPU copy of the acting agent, loaded with the learner's weights
+    at every collect. The envs step in the actor's own process (n_workers 0, one CPU), or in
+    n_workers sampler processes of its own, as the local sampler steps them (n_workers CPUs)."""
 
-    def __init__(self, cfg: Config, sizes: dict[str, int], block: tuple[int, int], seed: int
-                 ) -> None:
+    def __init__(self, cfg: Config, sizes: dict[str, int], block: tuple[int, int], seed: int,
+                 n_workers: int = 0) -> None:
         """sizes: obs_dim, act_dim, instr_dim, n_components (the learner's); block: the [lo, hi)
-        of cfg.env.n_envs this actor steps; seed: its envs'."""
+        of cfg.env.n_envs this actor steps; seed: its envs'; n_workers: its sampler processes."""
         self.lo, n_envs, self.n_batch = block[0], block[1] - block[0], cfg.env.n_envs
-        torch.set_num_threads(1)  # one CPU per actor: more threads only contend
+        torch.set_num_threads(1)  # the actor acts on one thread; its CPUs step envs
         cpu_cfg = dataclasses.replace(cfg, device="cpu")
         self.agent, self.obs_rms, _ = build_modules(cpu_cfg, sizes["obs_dim"], sizes["act_dim"],
                                                     sizes["instr_dim"], sizes["n_components"])
-        self.sampler = Sampler(n_envs, 0, cfg.env.horizon, cfg.env.n_roll, seed,
+        self.sampler = Sampler(n_envs, n_workers, cfg.env.horizon, cfg.env.n_roll, seed,
                                goal_observable=oracle.goal_observable(cfg.experimental.oracle))
 
     def node_id(self) -> str:
@@ -204,8 +228,10 @@ class RolloutWorker:
         """One meta-episode on this actor's envs. weights: {"agent": state_dict, "obs_rms":
         state_dict or None (raw policy obs), "training": the agent's mode}; tasks (b); instr
         (b, D) or None; noise (T, b, act_dim) float32. Returns {"storage": {field: (T, b, ...)},
-        "final_obs": (b, obs_dim), "final_feat": (b, F), "node_id", "collect_s"} as numpy."""
-        t0 = time.perf_counter()
+        "final_obs": (b, obs_dim), "final_feat": (b, F)} as numpy, and "node_id", "collect_s"
+        (wall) and "cpu_s" (CPU time of this process and its sampler workers)."""
+        workers = self.sampler.worker_pids()
+        t0, c0 = time.perf_counter(), time.process_time() + cpu_seconds(workers)
         self.agent.load_state_dict(weights["agent"])
         self.agent.train(weights["training"])
         obs_rms = None
@@ -220,7 +246,8 @@ class RolloutWorker:
         out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=storage_hook(storage))
         return {"storage": {f: getattr(storage, f).numpy() for f in STORAGE_FIELDS},
                 "final_obs": out.final_obs.numpy(), "final_feat": out.final_feat.numpy(),
-                "node_id": self.node_id(), "collect_s": time.perf_counter() - t0}
+                "node_id": self.node_id(), "collect_s": time.perf_counter() - t0,
+                "cpu_s": time.process_time() + cpu_seconds(workers) - c0}
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,6 +262,8 @@ class CollectStats:
     """Learner's wall time of the whole collect (noise, put, actors, assembly)."""
     actor_s: list[float]
     """Each actor's time for its meta-episode, weights loading included."""
+    actor_cpu_s: list[float]
+    """Each actor's CPU time for it (below actor_s when the actor waited for a CPU)."""
     actor_steps: list[int]
     """Env steps each actor took (T * b_i)."""
     node_ids: list[str]
@@ -266,11 +295,12 @@ class RayCollector:
         self.sizes = sizes
         self.owns_ray = owns_ray
         self.blocks = env_blocks(cfg.env.n_envs, n_actors)
+        self.n_workers = workers_per_actor(cfg, n_actors)
         self.last: CollectStats | None = None
         # SPREAD: on a cluster the actors go to as many nodes as have room, not all to the first.
-        worker = ray.remote(num_cpus=1, max_restarts=0)(RolloutWorker)
+        worker = ray.remote(num_cpus=max(1, self.n_workers), max_restarts=0)(RolloutWorker)
         self.actors = [worker.options(scheduling_strategy="SPREAD").remote(
-                           cfg, sizes, (lo, hi), seed=cfg.seed * 1000 + i)
+                           cfg, sizes, (lo, hi), seed=cfg.seed * 1000 + i, n_workers=self.n_workers)
                        for i, (lo, hi) in enumerate(self.blocks)]
         # Wait for every actor to be placed and built, so a failure shows here and not mid-run.
         self.node_ids: list[str] = self._get([a.node_id.remote() for a in self.actors])
@@ -313,6 +343,7 @@ class RayCollector:
         self.node_ids = [r["node_id"] for r in results]
         self.last = CollectStats(
             wall_s=time.perf_counter() - t0, actor_s=[r["collect_s"] for r in results],
+            actor_cpu_s=[r["cpu_s"] for r in results],
             actor_steps=[T * (hi - lo) for lo, hi in self.blocks], node_ids=self.node_ids,
             weights_bytes=_nbytes(weights["agent"]) + _nbytes(weights["obs_rms"] or {}),
             noise_bytes=noise.nbytes,
@@ -356,17 +387,27 @@ def _failed(ray: Any, ref: Any) -> bool:
     return False
 
 
+def workers_per_actor(cfg: Config, n_actors: int) -> int:
+    """Sampler processes of each actor: env.n_workers shared among the actors (at most one per
+    env); a share below 2 steps in the actor's own process (0): one worker would only add a pipe
+    to the stepping the actor could do itself."""
+    share = min(cfg.env.n_workers // n_actors, cfg.env.n_envs // n_actors)
+    return share if share >= 2 else 0
+
+
 def n_actors_for(cfg: Config, cluster_cpus: int) -> int:
     """env.ray_actors, or (0) one per CPU of the cluster, at most n_envs; ConfigError when the
-    asked number exceeds n_envs or the cluster's CPUs (each actor takes one)."""
+    asked number exceeds n_envs or the actors' CPUs (max(1, workers_per_actor) each) exceed the
+    cluster's."""
     asked, n_envs = cfg.env.ray_actors, cfg.env.n_envs
     if asked > n_envs:
         raise ConfigError(f"env.ray_actors = {asked} exceeds env.n_envs = {n_envs}: each actor "
                           "needs at least one env")
     n = asked or max(1, min(n_envs, cluster_cpus))
-    if n > cluster_cpus:
-        raise ConfigError(f"env.ray_actors = {n}, but the Ray cluster has {cluster_cpus} CPUs and "
-                          "each actor takes one (fewer actors, or more nodes)")
+    cpus = max(1, workers_per_actor(cfg, n))
+    if n * cpus > cluster_cpus:
+        raise ConfigError(f"env.ray_actors = {n} of {cpus} CPU(s) each, but the Ray cluster has "
+                          f"{cluster_cpus} CPUs (fewer actors or env.n_workers, or more nodes)")
     return n
 
 
