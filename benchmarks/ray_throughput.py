@@ -1,11 +1,13 @@
 """Collection rate of the ray backend against the local shared-memory sampler, in one run.
 
     .venv/bin/python benchmarks/ray_throughput.py [--preset ml10] [--variant cfohlr] [--rounds 3]
-        [--actors 0] [--n-envs B] [--horizon H]
+        [--actors 1 0] [--n-envs B] [--horizon H]
 
 One trainer (the preset's envs, workers and agent) collects the same tasks with the local sampler
 and with Ray actors (started on this machine, or the RAY_ADDRESS cluster), alternating, the first
-round of each a warm-up (envs built, actors started). Prints both rates in env steps/s, their
+round of each a warm-up (envs built, actors started); each ray layout of --actors in turn (by
+default one actor stepping its envs in the preset's env.n_workers sampler processes, then one
+actor per CPU stepping its envs in-process). Prints both rates in env steps/s, their
 ratio, each actor's own rate, and what one iteration moves through the object store (the weights
 put once, the policy noise, the trajectories returned): the numbers docs/distributed.md plans
 with. Rates are whole collects (Trainer.collect, bootstrap value included), not random actions.
@@ -34,59 +36,40 @@ from cfohlr.distributed.collector import cpu_seconds
 from cfohlr.train import Trainer
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="ml10", choices=list(PRESETS))
-    parser.add_argument("--variant", default="cfohlr", choices=VARIANTS)
-    parser.add_argument("--rounds", type=int, default=3, help="collects per backend, the first a warm-up")
-    parser.add_argument("--actors", type=int, default=0, help="ray actors (0: one per CPU Ray has)")
-    parser.add_argument("--n-envs", type=int, default=None, help="envs per collect (default the preset's)")
-    parser.add_argument("--horizon", type=int, default=None, help="steps per rollout (default the preset's)")
-    args = parser.parse_args()
-    if args.rounds < 2:
-        parser.error("--rounds must be >= 2 (the first is a warm-up)")
-    base = preset(args.preset)
-    cfg = dataclasses.replace(base, variant=args.variant, env=dataclasses.replace(
-        base.env, horizon=args.horizon or base.env.horizon, n_envs=args.n_envs or base.env.n_envs,
-        ray_actors=args.actors))
+def measure(trainer: Trainer, cfg, tasks: list, rounds: int) -> dict:
+    """Alternate local and ray collects of the same tasks (ray: cfg.env.ray_actors actors);
+    the first round of each is a warm-up. Rates, CPU per 1k env steps, traffic."""
     steps = cfg.steps_per_iter
-    with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, Path(tmp) / "run", quiet=True)
-        remote = open_collector(cfg, **trainer.sizes)
-        try:
-            tasks = trainer.task_sampler.sample()
-            times: dict[str, list[float]] = {"local": [], "ray": []}
-            cpu: dict[str, list[float]] = {"local": [], "ray": []}
-            actor_rates: list[float] = []
-            workers = trainer.sampler.worker_pids()
-            torch.set_num_threads(cfg.train.torch_threads)  # as Trainer.iteration collects
-            for r in range(args.rounds):
-                for name in ("local", "ray"):
-                    trainer.remote = remote if name == "ray" else None
-                    t0, c0, w0 = time.perf_counter(), time.process_time(), cpu_seconds(workers)
-                    trainer.collect(tasks)
-                    if r > 0:
-                        times[name].append(time.perf_counter() - t0)
-                        used = time.process_time() - c0
-                        if name == "ray":
-                            last = remote.last
-                            actor_rates += [s / t for s, t in zip(last.actor_steps, last.actor_s)]
-                            used += sum(last.actor_cpu_s)
-                        else:
-                            used += cpu_seconds(workers) - w0
-                        cpu[name].append(used)
-            stats = remote.last
-        finally:
-            trainer.remote = None
-            remote.close()
-            trainer.sampler.close()
-            trainer.lock.release()
+    remote = open_collector(cfg, **trainer.sizes)
+    times: dict[str, list[float]] = {"local": [], "ray": []}
+    cpu: dict[str, list[float]] = {"local": [], "ray": []}
+    actor_rates: list[float] = []
+    workers = trainer.sampler.worker_pids()
+    try:
+        for r in range(rounds):
+            for name in ("local", "ray"):
+                trainer.remote = remote if name == "ray" else None
+                t0, c0, w0 = time.perf_counter(), time.process_time(), cpu_seconds(workers)
+                trainer.collect(tasks)
+                if r == 0:
+                    continue
+                times[name].append(time.perf_counter() - t0)
+                used = time.process_time() - c0
+                if name == "ray":
+                    last = remote.last
+                    actor_rates += [s / t for s, t in zip(last.actor_steps, last.actor_s)]
+                    used += sum(last.actor_cpu_s)  # the actors and their sampler workers
+                else:
+                    used += cpu_seconds(workers) - w0
+                cpu[name].append(used)
+        stats = remote.last
+    finally:
+        trainer.remote = None
+        remote.close()
     rate = {k: steps / statistics.median(v) for k, v in times.items()}
     cpu_per_k = {k: 1000 * statistics.median(v) / steps for k, v in cpu.items()}
-    result = {
-        "preset": args.preset, "variant": args.variant, "n_envs": cfg.env.n_envs,
-        "n_workers": cfg.env.n_workers, "horizon": cfg.env.horizon, "n_roll": cfg.env.n_roll,
-        "actors": len(remote.blocks), "env_steps_per_collect": steps,
+    return {
+        "actors": len(remote.blocks), "workers_per_actor": remote.n_workers,
         "local_steps_per_s": round(rate["local"], 1), "ray_steps_per_s": round(rate["ray"], 1),
         "ratio_ray_over_local": round(rate["ray"] / rate["local"], 3),
         "actor_steps_per_s": round(statistics.median(actor_rates), 1),
@@ -96,16 +79,53 @@ def main() -> None:
         "trajectories_returned_bytes": stats.returned_bytes,
         "collect_s": {k: [round(x, 2) for x in v] for k, v in times.items()},
     }
-    print(f"local sampler ({cfg.env.n_workers} workers): {rate['local']:8.0f} env steps/s")
-    print(f"ray backend ({result['actors']} actors):     {rate['ray']:8.0f} env steps/s "
-          f"({result['actor_steps_per_s']:.0f} per actor)")
-    print(f"ratio ray / local: {result['ratio_ray_over_local']:.2f} (wall clock)")
-    print(f"CPU per 1,000 env steps: local {cpu_per_k['local']:.3f} s, ray {cpu_per_k['ray']:.3f} s; "
-          f"ratio on equal idle cores {result['cpu_ratio_local_over_ray']:.2f}")
-    print(f"per iteration: weights put {stats.weights_bytes / 1e6:.2f} MB once, noise "
-          f"{stats.noise_bytes / 1e6:.2f} MB, trajectories returned {stats.returned_bytes / 1e6:.2f} MB "
-          f"({steps} env steps)")
-    print(json.dumps(result))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="ml10", choices=list(PRESETS))
+    parser.add_argument("--variant", default="cfohlr", choices=VARIANTS)
+    parser.add_argument("--rounds", type=int, default=3, help="collects per backend, the first a warm-up")
+    parser.add_argument("--actors", type=int, nargs="+", default=[1, 0],
+                        help="ray layouts to measure, one after the other: actor counts (0: one per "
+                             "CPU Ray has); env.n_workers is shared among the actors (default 1 0)")
+    parser.add_argument("--n-envs", type=int, default=None, help="envs per collect (default the preset's)")
+    parser.add_argument("--horizon", type=int, default=None, help="steps per rollout (default the preset's)")
+    args = parser.parse_args()
+    if args.rounds < 2:
+        parser.error("--rounds must be >= 2 (the first is a warm-up)")
+    base = preset(args.preset)
+    cfg = dataclasses.replace(base, variant=args.variant, env=dataclasses.replace(
+        base.env, horizon=args.horizon or base.env.horizon, n_envs=args.n_envs or base.env.n_envs))
+    steps = cfg.steps_per_iter
+    layouts = []
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run", quiet=True)
+        try:
+            tasks = trainer.task_sampler.sample()
+            torch.set_num_threads(cfg.train.torch_threads)  # as Trainer.iteration collects
+            for n in args.actors:
+                layout_cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=n))
+                layouts.append(measure(trainer, layout_cfg, tasks, args.rounds))
+        finally:
+            trainer.sampler.close()
+            trainer.lock.release()
+    print(f"{args.preset} {args.variant}: {cfg.env.n_envs} envs x {cfg.env.meta_episode_len} steps "
+          f"per collect, local sampler with {cfg.env.n_workers} workers")
+    for m in layouts:
+        print(f"ray {m['actors']} actor(s) x {m['workers_per_actor']} sampler workers: "
+              f"{m['ray_steps_per_s']:.0f} env steps/s ({m['actor_steps_per_s']:.0f} per actor); "
+              f"local, interleaved: {m['local_steps_per_s']:.0f}; ratio {m['ratio_ray_over_local']:.2f} "
+              f"(wall clock); CPU per 1,000 env steps ray {m['cpu_s_per_1k_steps']['ray']:.3f} s, "
+              f"local {m['cpu_s_per_1k_steps']['local']:.3f} s: ratio on equal idle cores "
+              f"{m['cpu_ratio_local_over_ray']:.2f}")
+    m = layouts[-1]
+    print(f"per iteration: weights put {m['weights_put_bytes'] / 1e6:.2f} MB once, noise "
+          f"{m['noise_bytes'] / 1e6:.2f} MB, trajectories returned "
+          f"{m['trajectories_returned_bytes'] / 1e6:.2f} MB ({steps} env steps)")
+    print(json.dumps({"preset": args.preset, "variant": args.variant, "n_envs": cfg.env.n_envs,
+                      "n_workers": cfg.env.n_workers, "horizon": cfg.env.horizon,
+                      "n_roll": cfg.env.n_roll, "env_steps_per_collect": steps, "layouts": layouts}))
 
 
 if __name__ == "__main__":
