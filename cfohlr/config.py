@@ -209,6 +209,11 @@ class TrainConfig:
     update_threads: int = 0
     """Torch threads for the PPO and VAE updates, when the env workers idle; 0 = all cores. Use 1
     when several runs share the machine (oversubscribed torch threads spin and slow everyone)."""
+    overlap_vae: bool = False
+    """Run each iteration's VAE update in a background thread while the policy update and the
+    next collection go on: the acting encoder is then one VAE update behind (except right after
+    a checkpoint), the policy noise has its own RNG stream, every phase runs on torch_threads,
+    and a progress row is written once its VAE update is over."""
 
 
 @dataclass(frozen=True)

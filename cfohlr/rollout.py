@@ -168,12 +168,15 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
               obs_rms: RunningMeanStd | None = None, *, deterministic: bool = False,
               record_feats: bool = False, on_step: StepHook | None = None,
               on_reset: Callable[[np.ndarray], None] | None = None,
-              task_offset: int = 0, n_valid: int | None = None) -> BatchResult:
+              task_offset: int = 0, n_valid: int | None = None,
+              noise_generator: torch.Generator | None = None) -> BatchResult:
     """One meta-episode of `agent` on the sampler's envs, one task each (len n_envs).
 
     instr (B, D) or None (variants without a language gate); obs_rms normalises the policy's
     observations (None: raw). on_reset(obs (B, obs_dim)) is called after sampler.reset(), on_step
     after every step. The trainer's collect loop is this loop with an on_step that fills storage.
+    noise_generator: draw the policy noise from it (one (B, act_dim) draw per step) instead of
+    torch's global RNG, e.g. while another thread trains on the global one.
     """
     device = _device_of(agent)
     B = sampler.n_envs
@@ -195,14 +198,17 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     if feats is not None:
         feats[0] = feat.cpu()
     stats = MetaEpisodeStats(B, sampler.n_roll)
+    draw = _noise_source(agent, B, deterministic, noise_generator, device)
     if sampler.n_groups > 1:
         return _run_grouped(agent, sampler, tuple(tasks), instr, obs_rms, obs, feat, hidden, feats,
                             stats, deterministic, on_step, task_offset,
-                            B if n_valid is None else n_valid)
+                            B if n_valid is None else n_valid, draw)
     res: StepResult | None = None
     for t in range(T):
         policy_obs = obs_rms.normalize(obs) if obs_rms is not None else obs
-        action, logp, value = agent.act(policy_obs, feat, instr, deterministic=deterministic)
+        eps = draw() if noise_generator is not None else None  # else act draws it itself
+        action, logp, value = agent.act(policy_obs, feat, instr, deterministic=deterministic,
+                                        noise=eps)
         action = action.to(device)
         env_action = action.clamp(-1.0, 1.0)
         res = sampler.step(env_action.cpu().numpy())
@@ -222,10 +228,26 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
                        hidden, feats, instr)
 
 
+def _noise_source(agent: Any, batch: int, deterministic: bool, generator: torch.Generator | None,
+                  device: torch.device) -> Callable[[], Tensor | None]:
+    """The per-step policy noise: () -> (B, act_dim) standard normals, or None when the policy
+    acts without noise (deterministic, scripted). Agent.act's own draw (randn_like of the mean)
+    takes the same numbers from the global RNG."""
+    width = getattr(agent, "act_dim", None)  # scripted policies draw no noise
+
+    def draw() -> Tensor | None:
+        if deterministic or width is None:
+            return None
+        return torch.randn(batch, width, device=device, generator=generator)
+
+    return draw
+
+
 def _run_grouped(agent: Any, sampler: Sampler, tasks: tuple[TaskSpec, ...], instr: Tensor | None,
                  obs_rms: RunningMeanStd | None, obs: Tensor, feat: Tensor, hidden: Tensor,
                  feats: Tensor | None, stats: MetaEpisodeStats, deterministic: bool,
-                 on_step: StepHook | None, task_offset: int, n_valid: int) -> BatchResult:
+                 on_step: StepHook | None, task_offset: int, n_valid: int,
+                 draw: Callable[[], Tensor | None]) -> BatchResult:
     """run_batch's loop with double buffering: while one group of envs steps in its workers,
     the agent acts on (and encodes the transition of) another. Per step, one standard-normal
     draw of shape (B, act_dim) serves every group, so the policy noise is the lock-step loop's;
@@ -248,13 +270,8 @@ def _run_grouped(agent: Any, sampler: Sampler, tasks: tuple[TaskSpec, ...], inst
         sampler.step_group_async(g, env_action.cpu().numpy())
         return g_obs[g], policy_obs, g_feat[g], action, env_action, logp, value
 
-    def draw() -> Tensor | None:
-        width = getattr(agent, "act_dim", None)  # scripted policies draw no noise
-        if deterministic or width is None:
-            return None
-        return torch.randn(obs.shape[0], width, device=device)
-
-    acted = [act(g, eps) for g, eps in zip(range(len(rows)), [draw()] * len(rows))]
+    eps0 = draw()
+    acted = [act(g, eps0) for g in range(len(rows))]
     res_parts: list[StepResult] = []
     for t in range(T):
         eps = draw() if t + 1 < T else None

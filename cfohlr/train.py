@@ -17,6 +17,7 @@ checkpoint as it was, and holds a lock on its folder so that no second trainer w
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import dataclasses
 import math
@@ -24,6 +25,7 @@ import os
 import signal
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -227,6 +229,16 @@ class Trainer:
         self.task_sampler = TaskSampler(self.benchmark.train_tasks, cfg.env.n_envs,
                                         cfg.env.instances_per_category, cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
+        # train.overlap_vae: the VAE update runs in a thread (on torch's global RNG and its own
+        # buffer draws) while the main thread updates the policy (self.generator) and collects
+        # with `acting`, a copy of the agent whose policy noise has its own stream.
+        self.overlap = cfg.train.overlap_vae
+        self.vae_generator = torch.Generator().manual_seed(cfg.seed + 1) if self.overlap else self.generator
+        self.noise_generator = (torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
+                                if self.overlap else None)
+        self.vae_thread: ThreadPoolExecutor | None = None
+        self.vae_job: Future | None = None
+        self.open_row: tuple | None = None  # progress_row's arguments while its VAE update runs
         self.state = TrainState()
         self.saved_iteration: int | None = None
         self.stop_requested = False
@@ -240,21 +252,33 @@ class Trainer:
         except BaseException:
             self.sampler.close()
             raise
+        self.acting = copy.deepcopy(self.agent) if self.overlap else self.agent
 
     # ---------------------------------------------------------------- one iteration (Algorithm 1)
-    def iteration(self) -> dict[str, float]:
+    def iteration(self) -> dict[str, float] | None:
         """Collect n_envs meta-episodes -> VAE update -> policy rewards -> GAE -> PPO update ->
-        normaliser statistics -> the progress row."""
+        normaliser statistics -> the progress row.
+
+        train.overlap_vae: the VAE update starts in the background and runs on through the next
+        iteration's collection; the row returned is then the previous iteration's, completed by
+        its VAE metrics (None on the first iteration; finish_vae() completes the last)."""
         t0 = time.perf_counter()
         tasks = self.task_sampler.sample()
         torch.set_num_threads(self.cfg.train.torch_threads)
         batch = self.collect(tasks)
         t_collect = time.perf_counter() - t0
-        # Updates run while the env workers idle, so they may use every core.
-        torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
         encoder_frozen = encoder_freeze.frozen(self.cfg.experimental.encoder_freeze,
                                                self.state.env_steps)
-        vae_metrics = self.update_vae(batch, encoder_frozen)
+        if self.overlap:
+            # One thread count for every phase: the two threads' ops share torch's pool size,
+            # and a kernel's reduction order may depend on it.
+            done = self.finish_vae()
+            self.vae_job = self._vae_thread().submit(self.update_vae, batch, encoder_frozen)
+            vae_metrics: dict[str, float] = {}
+        else:
+            # Updates run while the env workers idle, so they may use every core.
+            torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
+            vae_metrics = self.update_vae(batch, encoder_frozen)
         rewards = self.policy_rewards(batch.storage)
         advantages, returns = compute_gae(rewards, batch.storage.values, batch.last_value,
                                           self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
@@ -265,14 +289,43 @@ class Trainer:
         self.state.iteration += 1
         self.state.env_steps += batch.storage.rewards.numel()
         self.state.wall_time_s += elapsed
-        return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
+        if not self.overlap:
+            return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
+        self.acting.copy_part_from(self.agent, vae=False)
+        self.open_row = (batch, elapsed, t_collect, lr, ppo_metrics, dataclasses.replace(self.state))
+        return done
+
+    def finish_vae(self) -> dict[str, float] | None:
+        """train.overlap_vae: wait for the VAE update in flight, give its encoder to the acting
+        copy, and return the progress row it completes, checked (None when none was in flight).
+        Raises TrainingDiverged like a lock-step iteration."""
+        if self.vae_job is None:
+            return None
+        vae_metrics = self.vae_job.result()  # re-raises what the update raised
+        self.vae_job = None
+        self.acting.copy_part_from(self.agent, vae=True)
+        assert self.open_row is not None
+        *args, state = self.open_row
+        self.open_row = None
+        now, self.state = self.state, state  # the row describes the iteration that made it
+        try:
+            row = self.progress_row(*args, vae_metrics)
+            self._check_finite(row)  # here, while no update is in flight
+        finally:
+            self.state = now
+        return row
+
+    def _vae_thread(self) -> ThreadPoolExecutor:
+        if self.vae_thread is None:
+            self.vae_thread = ThreadPoolExecutor(1, thread_name_prefix="cfohlr-vae")
+        return self.vae_thread
 
     @torch.no_grad()
     def collect(self, tasks: list[TaskSpec]) -> Collected:
         """One meta-episode on each env through the acting loop (cfohlr.rollout), filling the
         storage step by step, and the value of the state after the last step (the meta-episode
         ends in a truncation, so it is bootstrapped)."""
-        cfg, dev, agent = self.cfg, self.device, self.agent
+        cfg, dev, agent = self.cfg, self.device, self.acting
         instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
         storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
                                            self.sampler.obs_dim, self.sampler.act_dim,
@@ -291,7 +344,8 @@ class Trainer:
             # Ray actors run the same loop on their envs with this iteration's weights.
             storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr)
         else:
-            out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill)
+            out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill,
+                            noise_generator=self.noise_generator)
             final_obs, final_feat = out.final_obs.to(dev), out.final_feat
         final_obs = obs_rms.normalize(final_obs) if obs_rms is not None else final_obs
         last_value = agent.value(final_obs, final_feat, instr).cpu()
@@ -309,7 +363,7 @@ class Trainer:
         self.vae_buffer.add(s.prev_obs, s.env_actions, s.rewards, s.next_obs, s.rollout_done,
                             category, task_id, task_goal)
         return vae_update(self.agent, self.vae_opt, self.vae_buffer, self.cfg,
-                          generator=self.generator, device=self.device, train=not encoder_frozen)
+                          generator=self.vae_generator, device=self.device, train=not encoder_frozen)
 
     def policy_rewards(self, storage: MetaEpisodeStorage) -> torch.Tensor:
         """(T, B) rewards PPO trains on: the env's, scaled by the running return std."""
@@ -394,6 +448,8 @@ class Trainer:
             with deterministic_algorithms(self.device):
                 self._loop(total)
         finally:
+            if self.vae_thread is not None:
+                self.vae_thread.shutdown(wait=True)
             self.sampler.close()
             if self.remote is not None:
                 self.remote.close()
@@ -416,21 +472,32 @@ class Trainer:
                        unit_scale=True, dynamic_ncols=True, desc=f"train {cfg.variant}")
         try:
             while self.state.env_steps < total and not self.stop_requested:
-                row = self.iteration()
-                self._check_finite(row)
-                self._log(row)
-                if bar is not None:
-                    bar.update(min(row["env_steps"], total) - bar.n)
-                    bar.set_postfix(sps=f"{row['steps_per_s']:.0f}",
-                                    succ=f"{row['success_r1']:.2f}/{row[f'success_r{cfg.env.n_roll}']:.2f}")
+                self._record(self.iteration(), bar)
                 if self.state.iteration % cfg.train.checkpoint_every == 0:
+                    # A checkpoint holds no update in flight (and the acting encoder is the
+                    # agent's after it), so a resumed run goes on as this one does.
+                    self._record(self.finish_vae(), bar)
                     self.save()
+            self._record(self.finish_vae(), bar)
             self.save()
         finally:
             if bar is not None:
                 bar.close()
             if self.tb is not None:
                 self.tb.close()
+
+    def _record(self, row: dict[str, float] | None, bar: Any) -> None:
+        """Check a finished iteration's row, append it to progress.csv and TensorBoard, show it."""
+        if row is None:
+            return
+        if not self.overlap:  # finish_vae checked it
+            self._check_finite(row)
+        self._log(row)
+        if bar is not None:
+            n_roll = self.cfg.env.n_roll
+            bar.update(min(row["env_steps"], bar.total) - bar.n)
+            bar.set_postfix(sps=f"{row['steps_per_s']:.0f}",
+                            succ=f"{row['success_r1']:.2f}/{row[f'success_r{n_roll}']:.2f}")
 
     def _check_finite(self, row: dict[str, float]) -> None:
         """Raise TrainingDiverged naming the first quantity that is NaN or inf after this iteration:
@@ -491,6 +558,9 @@ class Trainer:
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
+        if self.overlap:
+            optim["vae_generator"] = self.vae_generator.get_state()
+            optim["noise_generator"] = self.noise_generator.get_state()
         readout = self.goal_readout
         if readout is not None and readout.pairs:  # the goal read-out's FIFO, so resume goes on alike
             optim["goal_readout"] = {
@@ -521,6 +591,9 @@ class Trainer:
             self.vae_opt.load_state_dict(ck.optim_state["vae"])
             torch.set_rng_state(ck.optim_state["torch_rng"].cpu())
             self.generator.set_state(ck.optim_state["generator"].cpu())
+            if self.overlap and "vae_generator" in ck.optim_state:
+                self.vae_generator.set_state(ck.optim_state["vae_generator"].cpu())
+                self.noise_generator.set_state(ck.optim_state["noise_generator"].cpu())
             held = ck.optim_state.get("goal_readout")
             if held is not None and (readout := self.goal_readout) is not None:
                 for m, g in zip(held["means"].cpu().numpy(), held["goals"].cpu().numpy(), strict=True):
