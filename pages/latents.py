@@ -68,7 +68,6 @@ m2.metric("Silhouette by instance (mean)", cached.fmt_score(scores["instance_mea
 m3.metric("Points", f"{scores['n_points']:,}", help=f"{len(latent.task_ids)} meta-episodes")
 
 
-
 def _clicked(key: str, split: str, horizon: int, deterministic: bool) -> None:
     # A click selects one point: open the Replay page at that task and frame (the page
     # switches at the top of the next run; a callback may not switch pages itself).
@@ -79,8 +78,6 @@ def _clicked(key: str, split: str, horizon: int, deterministic: bool) -> None:
 
 
 episode = (latent.split, latent.horizon, request.deterministic)
-
-
 st.subheader("Holistic view: all categories")
 st.caption("Click a point to replay its meta-episode at that frame (Replay page).")
 chart(cached.holistic_figure(latent, method, stride), stem(folder, "latents", "holistic", method),

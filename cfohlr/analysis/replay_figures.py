@@ -81,7 +81,7 @@ def gate_figure(rec: Recording, other: Recording | None = None,
                              name=label if len(recs) > 1 else "alpha", marker_color=colour,
                              hovertext=[text] * K, hovertemplate="%{x}: %{y:.3f}<br>%{hovertext}"
                                                                  "<extra></extra>"))
-    title = "Gate weights (the same at every frame: the gate reads the instruction only)"
+    title = "Gate weights (the instruction's; the same at every frame)"
     if len(recs) == 2:
         tv = 0.5 * float(np.abs(np.asarray(recs[0].gate) - np.asarray(recs[1].gate)).sum())
         title = f"Gate weights, own vs edited instruction (total variation {tv:.3f})"
