@@ -102,6 +102,41 @@ def test_cli_train_with_the_ray_backend_writes_the_local_runs_checkpoint(tmp_pat
     assert all(torch.equal(ours[k], theirs[k]) for k in theirs)  # same seed, same run
 
 
+@pytest.mark.slow
+def test_sigterm_to_a_ray_backend_trainer_saves_and_stops_ray(tmp_path: Path) -> None:
+    """SIGTERM to `cfohlr train --env.backend ray`: the iteration finishes, the checkpoint is
+    saved, exit 143, and the Ray it started is gone (no raylet of its session left)."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    proc = subprocess.Popen([sys.executable, "-m", "cfohlr", "train", "--preset", "smoke", "--variant",
+                             "varibad", "--env.backend", "ray", "--env.horizon", str(H),
+                             "--train.total-env-steps", "1000000", "--train.checkpoint-every", "1000",
+                             "--quiet", "--out", str(out)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "progress.csv").exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.stdout.read()
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, output
+    meta = ckpt_io.read_meta(out / "checkpoint")
+    assert meta["env_steps"] > 0 and meta["env_steps"] % (4 * 2 * H) == 0
+    # The raylet of the Ray it started names the session by the trainer's PID.
+    leftover = subprocess.run(["pgrep", "-f", f"_{proc.pid}/sockets/raylet"], capture_output=True,
+                              text=True)
+    assert leftover.stdout == ""
+
+
 def test_two_node_cluster_collects_from_actors_on_both_nodes(tmp_path: Path) -> None:
     from ray.cluster_utils import Cluster
 

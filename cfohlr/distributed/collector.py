@@ -6,7 +6,8 @@ sampler's worker blocks):
 
     learner: noise (T, B, A) drawn from torch's RNG; ray.put({agent weights, obs_rms}) once
     actor i: loads the weights, runs cfohlr.rollout.run_batch on its b_i envs (the one acting
-             loop) with noise[:, block], returns its (T, b_i, ...) trajectories as numpy arrays
+             loop; the envs step in the actor's process or in sampler workers of its own) with
+             noise[:, block], returns its (T, b_i, ...) trajectories as numpy arrays
     learner: concatenates the blocks along B into a MetaEpisodeStorage (T, B, ...)
 
 Same seeds -> same trajectories as the local sampler: Meta-World's resets are deterministic per
