@@ -219,6 +219,14 @@ def test_report_is_byte_identical_when_rerun(root: Path, monkeypatch: pytest.Mon
     assert "wrote docs/results.md" in capsys.readouterr().out
 
 
+def test_intervals_are_clipped_to_the_range_of_the_score() -> None:
+    # Two seeds at 20% and 34%: the t-interval is 27 +- 88.9 points, past both ends.
+    assert report.fmt_interval(t_interval([0.20, 0.34])) == "27.0 [0.0, 100.0]"
+    assert report.fmt_interval(t_interval([0.5, 0.52])) == "51.0 [38.3, 63.7]"  # inside: as is
+    assert (report.fmt_interval(t_interval([0.9, 0.4]), scale=1.0, digits=3, signed=True,
+                                bounds=(-1.0, 1.0)) == "+0.650 [-1.000, +1.000]")
+
+
 def test_report_has_every_variant_with_intervals_from_the_numbers(root: Path, tmp_path: Path) -> None:
     text, figures = report.build_report(root, tmp_path / "results.md")
     for variant in ("cfohlr", "no_c2f", "varibad"):

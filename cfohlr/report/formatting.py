@@ -16,15 +16,18 @@ def pct(v: float) -> str:
 
 
 def fmt_interval(ci: stats.Interval | None, scale: float = 100.0, digits: int = 1,
-                 signed: bool = False) -> str:
-    """"45.0 [30.1, 59.9]" (estimate [95% low, high]), or the estimate alone for one seed."""
+                 signed: bool = False, bounds: tuple[float, float] = (0.0, 1.0)) -> str:
+    """"45.0 [30.1, 59.9]" (estimate [95% low, high]), or the estimate alone for one seed. The
+    interval is clipped to `bounds` (unscaled; a success rate lies in [0, 1]): a t-interval of
+    two seeds can reach far past them."""
     if ci is None:
         return "not evaluated"
     f = f"{{:{'+' if signed else ''}.{digits}f}}"
     est = f.format(ci.estimate * scale)
     if math.isnan(ci.low):
         return est
-    return f"{est} [{f.format(ci.low * scale)}, {f.format(ci.high * scale)}]"
+    low, high = max(ci.low, bounds[0]), min(ci.high, bounds[1])
+    return f"{est} [{f.format(low * scale)}, {f.format(high * scale)}]"
 
 
 def duration(seconds: float) -> str:

@@ -75,7 +75,8 @@ def _per_class(gs: Sequence[Group], split: str, h: str) -> list[str]:
 
 def _latent_cell(g: Group, key: str) -> str:
     ci = g.latent_interval(key)
-    return "n/a" if ci is None else fmt_interval(ci, scale=1.0, digits=3, signed=True)
+    return "n/a" if ci is None else fmt_interval(ci, scale=1.0, digits=3, signed=True,
+                                                 bounds=(-1.0, 1.0))  # a silhouette's range
 
 
 def _latents(gs: Sequence[Group], h: str) -> list[str]:
@@ -154,8 +155,8 @@ def _intro(root: Path, command: str) -> list[str]:
         "Success is the fraction of tasks where `info[\"success\"]` held at any step of the "
         "rollout: rollout 1 is zero-shot, rollout 2 follows one rollout of the same task, max is "
         "success in either; a split's score is the mean over its task classes. Across seeds: "
-        "mean and, with 2 or more seeds, the 95% t-interval `[low, high]` (not clipped to "
-        "[0, 100]); a single number means a single seed.",
+        "mean and, with 2 or more seeds, the 95% t-interval `[low, high]`, clipped to "
+        "[0, 100] (with 2 seeds it is wide); a single number means a single seed.",
         "",
         "All of these runs are tiny next to the paper's (hundreds of millions of env steps): "
         "they show what these budgets give on this machine, not whether the paper's claims hold.",
