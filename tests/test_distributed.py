@@ -15,6 +15,7 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import cli
+from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.config import ConfigError, preset
 from cfohlr.distributed import (
     RayMissing,
@@ -25,7 +26,8 @@ from cfohlr.distributed import (
     open_collector,
     workers_per_actor,
 )
-from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS
+from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS, storage_hook
+from cfohlr.rollout import run_batch
 from cfohlr.train import Trainer
 
 try:
@@ -82,6 +84,17 @@ def test_ray_collect_is_the_local_collect(tmp_path: Path, actors: int, workers: 
                                           for v in [*remote.agent.state_dict().values(),
                                                     *remote.obs_rms.state_dict().values()])
         assert stats.returned_bytes > 0 and stats.noise_bytes == 2 * H * 4 * 4 * 4
+        # The noise from a generator of its own (train.overlap_vae), as run_batch takes it; the
+        # global RNG is then left alone.
+        instr = torch.stack([local.instr[t.category] for t in tasks])
+        ref = MetaEpisodeStorage.empty(2 * H, 4, 39, 4, local.agent.latent_feat_dim)
+        run_batch(local.agent, local.sampler, tasks, instr, local.obs_rms, on_step=storage_hook(ref),
+                  noise_generator=torch.Generator().manual_seed(3))
+        before = torch.get_rng_state()
+        got, _, _ = remote.remote.collect(remote.agent, remote.obs_rms, tasks, instr,
+                                          noise_generator=torch.Generator().manual_seed(3))
+        assert all(torch.equal(getattr(ref, f), getattr(got, f)) for f in STORAGE_FIELDS)
+        assert torch.equal(before, torch.get_rng_state())
     finally:
         remote.remote.close()
         for t in (local, remote):

@@ -309,9 +309,12 @@ class RayCollector:
 
     @torch.no_grad()
     def collect(self, agent: Any, obs_rms: RunningMeanStd | None, tasks: Sequence[TaskSpec],
-                instr: Tensor | None) -> tuple[MetaEpisodeStorage, Tensor, Tensor]:
+                instr: Tensor | None, noise_generator: torch.Generator | None = None
+                ) -> tuple[MetaEpisodeStorage, Tensor, Tensor]:
         """One meta-episode on each of the B envs with the agent's current weights. obs_rms
-        normalises the policy's obs (None: raw); tasks (B); instr (B, D) on the agent's device.
+        normalises the policy's obs (None: raw); tasks (B); instr (B, D) on the agent's device;
+        noise_generator: the policy noise's generator, as run_batch takes it (None: torch's
+        global RNG, as Agent.act draws it).
         Returns (storage (T, B, ...) on the CPU, full; final_obs (B, obs_dim) raw, the obs after
         the last step; final_feat (B, F) the belief after the last transition), both on the
         agent's device."""
@@ -323,7 +326,8 @@ class RayCollector:
         dev = next(agent.parameters()).device
         # The local loop's draws, in its order (module docstring): one (B, A) tensor per step.
         dtype = agent.log_std.dtype
-        noise = torch.stack([torch.randn(B, self.sizes["act_dim"], device=dev, dtype=dtype)
+        noise = torch.stack([torch.randn(B, self.sizes["act_dim"], device=dev, dtype=dtype,
+                                         generator=noise_generator)
                              for _ in range(T)]).cpu().numpy()
         weights = {"agent": {k: v.detach().cpu() for k, v in agent.state_dict().items()},
                    "obs_rms": (None if obs_rms is None
