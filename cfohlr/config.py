@@ -37,7 +37,8 @@ class EnvConfig:
     n_envs: int = 10
     """B: environments stepped in lock-step, each on its own task (SDVT ML10: 10 processes)."""
     n_workers: int = 2
-    """Worker processes of the sampler (0 = step every env in the main process). 2 = the cores here."""
+    """Worker processes of the sampler (0 = step every env in the main process). 2 = the cores here.
+    The ray backend shares them among its actors (an actor with fewer than 2 steps in-process)."""
     instances_per_category: int = 2
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
@@ -50,8 +51,8 @@ class EnvConfig:
     processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the
     acting agent (needs the distributed extra; RAY_ADDRESS or `ray start` for a cluster)."""
     ray_actors: int = 0
-    """Rollout actors of the ray backend (each owns a group of the n_envs envs); 0 = one per
-    CPU Ray reports, at most n_envs."""
+    """Rollout actors of the ray backend (each owns a group of the n_envs envs and steps them in
+    its share of n_workers sampler processes); 0 = one per node of the Ray cluster, at most n_envs."""
 
     @property
     def meta_episode_len(self) -> int:

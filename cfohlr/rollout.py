@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.experimental import oracle
 from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
@@ -97,6 +98,22 @@ class BatchResult:
     """(T + 1, B, F) on the CPU when record_feats: row 0 the prior, row t after t transitions."""
     instr: Tensor | None
     """(B, D) instruction embeddings used."""
+
+
+def storage_hook(storage: MetaEpisodeStorage) -> StepHook:
+    """run_batch's on_step hook that writes each step into the trainer's storage (T, B, ...) on
+    the CPU: what Trainer.collect and the ray backend's actors keep of a step."""
+
+    def fill(res: StepResult, step: AgentStep) -> None:
+        storage.insert(policy_obs=step.policy_obs.cpu(), prev_obs=step.obs.cpu(),
+                       next_obs=torch.from_numpy(res.next_obs), actions=step.action.cpu(),
+                       env_actions=step.env_action.cpu(), logps=step.logp.cpu(),
+                       values=step.value.cpu(), rewards=torch.from_numpy(res.reward),
+                       successes=torch.from_numpy(res.success), feats=step.feat.cpu(),
+                       rollout_done=torch.from_numpy(res.rollout_done).float())
+
+    return fill
+
 
 
 # --------------------------------------------------------------------------------------------

@@ -42,8 +42,8 @@ from cfohlr.config import Config, ConfigError, to_dict, validate
 from cfohlr.experimental import LEVERS, encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import AgentStep, run_batch
-from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec, load_benchmark
+from cfohlr.rollout import run_batch, storage_hook
+from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
 from cfohlr.tasks.instructions import ALL_CLASSES
 
@@ -219,8 +219,12 @@ class Trainer:
         if cfg.env.backend == "ray":
             from cfohlr.distributed import open_collector  # the optional extra, imported on use
 
-            self.remote = open_collector(cfg, self.sampler.obs_dim, self.sampler.act_dim,
-                                         instr_dim, self.n_components)
+            try:
+                self.remote = open_collector(cfg, self.sampler.obs_dim, self.sampler.act_dim,
+                                             instr_dim, self.n_components)
+            except BaseException:
+                self.sampler.close()
+                raise
         self.sizes = {"obs_dim": self.sampler.obs_dim, "act_dim": self.sampler.act_dim,
                       "instr_dim": instr_dim, "n_components": self.n_components}
         self.ppo_opt = torch.optim.Adam(self.agent.policy_parameters(), lr=cfg.ppo.lr, eps=1e-5)
@@ -327,25 +331,17 @@ class Trainer:
         ends in a truncation, so it is bootstrapped)."""
         cfg, dev, agent = self.cfg, self.device, self.acting
         instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
-        storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
-                                           self.sampler.obs_dim, self.sampler.act_dim,
-                                           agent.latent_feat_dim)
-
-        def fill(res: StepResult, step: AgentStep) -> None:
-            storage.insert(policy_obs=step.policy_obs.cpu(), prev_obs=step.obs.cpu(),
-                           next_obs=torch.from_numpy(res.next_obs), actions=step.action.cpu(),
-                           env_actions=step.env_action.cpu(), logps=step.logp.cpu(),
-                           values=step.value.cpu(), rewards=torch.from_numpy(res.reward),
-                           successes=torch.from_numpy(res.success), feats=step.feat.cpu(),
-                           rollout_done=torch.from_numpy(res.rollout_done).float())
-
         obs_rms = self.obs_rms if cfg.ppo.norm_obs else None
         if self.remote is not None:
             # Ray actors run the same loop on their envs with this iteration's weights.
-            storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr)
+            storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr,
+                                                                 self.noise_generator)
         else:
-            out = run_batch(agent, self.sampler, tasks, instr, obs_rms, on_step=fill,
-                            noise_generator=self.noise_generator)
+            storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
+                                               self.sampler.obs_dim, self.sampler.act_dim,
+                                               agent.latent_feat_dim)
+            out = run_batch(agent, self.sampler, tasks, instr, obs_rms,
+                            on_step=storage_hook(storage), noise_generator=self.noise_generator)
             final_obs, final_feat = out.final_obs.to(dev), out.final_feat
         final_obs = obs_rms.normalize(final_obs) if obs_rms is not None else final_obs
         last_value = agent.value(final_obs, final_feat, instr).cpu()

@@ -26,8 +26,8 @@ from cfohlr.distributed import (
     open_collector,
     workers_per_actor,
 )
-from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS, storage_hook
-from cfohlr.rollout import run_batch
+from cfohlr.distributed.collector import INSTALL_HINT, STORAGE_FIELDS
+from cfohlr.rollout import run_batch, storage_hook
 from cfohlr.train import Trainer
 
 try:
@@ -190,8 +190,9 @@ def test_without_ray_the_backend_says_how_to_install(monkeypatch: pytest.MonkeyP
 
 def test_actor_counts_and_env_blocks() -> None:
     cfg = _smoke("ray")  # 4 envs
-    assert n_actors_for(cfg, cluster_cpus=2) == 2
-    assert n_actors_for(cfg, cluster_cpus=16) == 4  # at most one actor per env
+    assert n_actors_for(cfg, cluster_cpus=2) == 1  # default: one actor per node
+    assert n_actors_for(cfg, cluster_cpus=16, nodes=3) == 3
+    assert n_actors_for(cfg, cluster_cpus=16, nodes=8) == 4  # at most one actor per env
     with pytest.raises(ConfigError, match="exceeds env.n_envs"):
         n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=5)), 16)
     with pytest.raises(ConfigError, match="has 2 CPUs"):

@@ -39,6 +39,7 @@ def main(argv: list[str]) -> int:
     import tyro
 
     from cfohlr.config import Config, ConfigError, config_problems, from_dict, preset
+    from cfohlr.distributed import RolloutWorkerError  # a failed rollout actor: one line
     from cfohlr.tasks.instructions import ALL_CLASSES
     from cfohlr.train import CHECKPOINT_DIR, RunFolderError, Trainer, TrainError, check_run_folder
 
@@ -84,7 +85,7 @@ def main(argv: list[str]) -> int:
         path = trainer.run()
     except (ConfigError, RunFolderError) as e:
         return fail(str(e), 2)
-    except (ckpt_io.CheckpointError, TrainError) as e:
+    except (ckpt_io.CheckpointError, TrainError, RolloutWorkerError) as e:
         return fail(str(e), 1)
     except KeyboardInterrupt:
         if trainer is None:

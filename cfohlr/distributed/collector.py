@@ -34,8 +34,8 @@ from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.config import Config, ConfigError
 from cfohlr.experimental import oracle
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import AgentStep, StepHook, run_batch
-from cfohlr.tasks import Sampler, StepResult, TaskSpec
+from cfohlr.rollout import run_batch, storage_hook
+from cfohlr.tasks import Sampler, TaskSpec
 
 if TYPE_CHECKING:
     from cfohlr.models.normalization import RunningMeanStd
@@ -133,21 +133,6 @@ def env_blocks(n_envs: int, n_blocks: int) -> list[tuple[int, int]]:
 
 # --------------------------------------------------------------------------------------------
 # The actor
-
-
-def storage_hook(storage: MetaEpisodeStorage) -> StepHook:
-    """run_batch's on_step hook that writes each step into storage (T, b, ...) on the CPU, field
-    for field as Trainer.collect's local hook does."""
-
-    def fill(res: StepResult, step: AgentStep) -> None:
-        storage.insert(policy_obs=step.policy_obs.cpu(), prev_obs=step.obs.cpu(),
-                       next_obs=torch.from_numpy(res.next_obs), actions=step.action.cpu(),
-                       env_actions=step.env_action.cpu(), logps=step.logp.cpu(),
-                       values=step.value.cpu(), rewards=torch.from_numpy(res.reward),
-                       successes=torch.from_numpy(res.success), feats=step.feat.cpu(),
-                       rollout_done=torch.from_numpy(res.rollout_done).float())
-
-    return fill
 
 
 def _pad_rows(x: Tensor, lo: int, n: int) -> Tensor:
@@ -400,15 +385,16 @@ def workers_per_actor(cfg: Config, n_actors: int) -> int:
     return share if share >= 2 else 0
 
 
-def n_actors_for(cfg: Config, cluster_cpus: int) -> int:
-    """env.ray_actors, or (0) one per CPU of the cluster, at most n_envs; ConfigError when the
-    asked number exceeds n_envs or the actors' CPUs (max(1, workers_per_actor) each) exceed the
-    cluster's."""
+def n_actors_for(cfg: Config, cluster_cpus: int, nodes: int = 1) -> int:
+    """env.ray_actors, or (0) one per node of the cluster, at most n_envs (an actor then steps
+    its share of env.n_workers in sampler processes of its own: the faster layout, measured in
+    docs/distributed.md); ConfigError when the asked number exceeds n_envs or the actors' CPUs
+    (max(1, workers_per_actor) each) exceed the cluster's."""
     asked, n_envs = cfg.env.ray_actors, cfg.env.n_envs
     if asked > n_envs:
         raise ConfigError(f"env.ray_actors = {asked} exceeds env.n_envs = {n_envs}: each actor "
                           "needs at least one env")
-    n = asked or max(1, min(n_envs, cluster_cpus))
+    n = asked or max(1, min(n_envs, nodes))
     cpus = max(1, workers_per_actor(cfg, n))
     if n * cpus > cluster_cpus:
         raise ConfigError(f"env.ray_actors = {n} of {cpus} CPU(s) each, but the Ray cluster has "
@@ -424,7 +410,8 @@ def open_collector(cfg: Config, obs_dim: int, act_dim: int, instr_dim: int, n_co
     ray = import_ray()
     owns = init_ray()
     try:
-        n = n_actors_for(cfg, int(ray.cluster_resources().get("CPU", 0)))
+        nodes = sum(1 for node in ray.nodes() if node.get("Alive"))
+        n = n_actors_for(cfg, int(ray.cluster_resources().get("CPU", 0)), nodes)
         sizes = {"obs_dim": obs_dim, "act_dim": act_dim, "instr_dim": instr_dim,
                  "n_components": n_components}
         return RayCollector(cfg, sizes, n, owns)
