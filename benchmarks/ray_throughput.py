@@ -1,13 +1,13 @@
 """Collection rate of the ray backend against the local shared-memory sampler, in one run.
 
     .venv/bin/python benchmarks/ray_throughput.py [--preset ml10] [--variant cfohlr] [--rounds 3]
-        [--actors 1 0] [--n-envs B] [--horizon H]
+        [--actors 0 2] [--n-envs B] [--horizon H]
 
 One trainer (the preset's envs, workers and agent) collects the same tasks with the local sampler
 and with Ray actors (started on this machine, or the RAY_ADDRESS cluster), alternating, the first
 round of each a warm-up (envs built, actors started); each ray layout of --actors in turn (by
-default one actor stepping its envs in the preset's env.n_workers sampler processes, then one
-actor per CPU stepping its envs in-process). Prints both rates in env steps/s, their
+default env.ray_actors = 0, one actor per node stepping its envs in the preset's env.n_workers
+sampler processes, then two actors stepping their envs in-process). Prints both rates in env steps/s, their
 ratio, each actor's own rate, and what one iteration moves through the object store (the weights
 put once, the policy noise, the trajectories returned): the numbers docs/distributed.md plans
 with. Rates are whole collects (Trainer.collect, bootstrap value included), not random actions.
@@ -86,9 +86,10 @@ def main() -> None:
     parser.add_argument("--preset", default="ml10", choices=list(PRESETS))
     parser.add_argument("--variant", default="cfohlr", choices=VARIANTS)
     parser.add_argument("--rounds", type=int, default=3, help="collects per backend, the first a warm-up")
-    parser.add_argument("--actors", type=int, nargs="+", default=[1, 0],
-                        help="ray layouts to measure, one after the other: actor counts (0: one per "
-                             "CPU Ray has); env.n_workers is shared among the actors (default 1 0)")
+    parser.add_argument("--actors", type=int, nargs="+", default=[0, 2],
+                        help="ray layouts to measure, one after the other: actor counts (0: the "
+                             "default, one per node); env.n_workers is shared among the actors "
+                             "(default 0 2)")
     parser.add_argument("--n-envs", type=int, default=None, help="envs per collect (default the preset's)")
     parser.add_argument("--horizon", type=int, default=None, help="steps per rollout (default the preset's)")
     args = parser.parse_args()
