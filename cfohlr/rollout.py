@@ -115,7 +115,6 @@ def storage_hook(storage: MetaEpisodeStorage) -> StepHook:
     return fill
 
 
-
 # --------------------------------------------------------------------------------------------
 # Scripted policies through the same loop
 
@@ -289,7 +288,6 @@ def _run_grouped(agent: Any, sampler: Sampler, tasks: tuple[TaskSpec, ...], inst
 
     eps0 = draw()
     acted = [act(g, eps0) for g in range(len(rows))]
-    res_parts: list[StepResult] = []
     for t in range(T):
         eps = draw() if t + 1 < T else None
         res_parts, next_feats, was = [], [], acted
@@ -314,8 +312,8 @@ def _run_grouped(agent: Any, sampler: Sampler, tasks: tuple[TaskSpec, ...], inst
         if on_step is not None:
             o, po, f, a, ea, lp, v = (torch.cat([w[i] for w in was]) for i in range(7))
             on_step(res, AgentStep(t, o, po, f, a, ea, lp, v, next_feat, task_offset, n_valid))
-    final = StepResult.concat(res_parts)
-    return BatchResult(tasks, stats, torch.from_numpy(final.next_obs).to(device), torch.cat(g_feat),
+    # res: the last step, all rows (T >= 1, the sampler checks horizon and n_roll).
+    return BatchResult(tasks, stats, torch.from_numpy(res.next_obs).to(device), torch.cat(g_feat),
                        torch.cat(g_hidden), feats, instr)
 
 

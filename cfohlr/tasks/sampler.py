@@ -320,12 +320,16 @@ class Sampler:
         self.goal_observable = goal_observable
         # In-process stepping runs inside step_async, so groups there would overlap nothing.
         self.n_groups = min(n_groups, self.n_workers) if self.n_workers else 1
-        blocks = np.array_split(np.arange(self.n_envs), max(self.n_workers, 1))
-        per_group = np.array_split(np.arange(len(blocks)), self.n_groups)
+        # Env rows [lo, hi) of each worker (one block of all envs in-process), and the groups:
+        # whole worker blocks.
+        self._bounds: list[tuple[int, int]] = [
+            (int(b[0]), int(b[-1]) + 1)
+            for b in np.array_split(np.arange(self.n_envs), max(self.n_workers, 1))]
+        per_group = np.array_split(np.arange(len(self._bounds)), self.n_groups)
         self._group_workers: list[list[int]] = [[int(w) for w in ws] for ws in per_group]
         self.group_bounds: list[tuple[int, int]] = [
-            (int(blocks[ws[0]][0]), int(blocks[ws[-1]][-1]) + 1) for ws in per_group]
-        """Env rows [lo, hi) of each group: whole worker blocks, stepped independently."""
+            (self._bounds[ws[0]][0], self._bounds[ws[-1]][1]) for ws in self._group_workers]
+        """Env rows [lo, hi) of each group, stepped independently."""
         # Steps taken by each group in this meta-episode (None: not reset yet), and the rollout
         # index of a step a group has in flight (step_async without its step_wait yet).
         self._tg: list[int] | None = None
@@ -334,7 +338,6 @@ class Sampler:
         self._closed = False
         self._procs: list = []
         self._conns: list = []
-        self._bounds: list[tuple[int, int]] = []
         self._block: _EnvBlock | None = None
         if self.n_workers == 0:
             local = {k: np.zeros(n_envs * w, np.float32) for k, w in _WIDTHS.items()}
@@ -359,10 +362,8 @@ class Sampler:
             ctx.set_forkserver_preload([__name__])
         raw = {k: ctx.RawArray("f", self.n_envs * w) for k, w in _WIDTHS.items()}
         self._buf = _Buffers(raw, self.n_envs)
-        blocks = np.array_split(np.arange(self.n_envs), self.n_workers)  # as __init__'s groups
         try:
-            for w, idx in enumerate(blocks):
-                lo, hi = int(idx[0]), int(idx[-1]) + 1
+            for w, (lo, hi) in enumerate(self._bounds):
                 parent_end, child_end = ctx.Pipe(duplex=True)
                 proc = ctx.Process(
                     target=_worker_main,
@@ -375,7 +376,6 @@ class Sampler:
                 child_end.close()  # so that the parent sees EOF once the worker is gone
                 self._procs.append(proc)
                 self._conns.append(parent_end)
-                self._bounds.append((lo, hi))
         except BaseException:
             self._kill_workers()
             raise
