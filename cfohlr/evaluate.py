@@ -368,6 +368,52 @@ def write_eval(path: str | Path, report: dict[str, Any]) -> Path:
     return path
 
 
+MERGE_KEYS = ("goals", "seeds", "deterministic", "horizon", "n_roll", "classes")
+"""Settings two evaluations must share for their splits to sit in one eval.json."""
+
+
+def merge_evaluations(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `extra`'s splits added (a split in both takes `extra`'s numbers), for one
+    eval.json that covers train and test from separate runs. Both must be of the same weights
+    (env_steps) and share MERGE_KEYS; raises EvaluationError naming what differs."""
+    if base["checkpoint"].get("env_steps") != extra["checkpoint"].get("env_steps"):
+        raise EvaluationError(
+            f"cannot merge evaluations of different weights (env steps "
+            f"{base['checkpoint'].get('env_steps')} vs {extra['checkpoint'].get('env_steps')}): "
+            "evaluate every split again with --out eval.json")
+    differ = [k for k in MERGE_KEYS if base["settings"].get(k) != extra["settings"].get(k)]
+    if differ:
+        raise EvaluationError(
+            "cannot merge evaluations with different " + ", ".join(differ) + " ("
+            + "; ".join(f"{k} {base['settings'].get(k)!r} vs {extra['settings'].get(k)!r}"
+                        for k in differ) + "): evaluate with the eval.json's settings")
+    merged = json.loads(json.dumps(base))
+    new = extra["settings"]["splits"]
+    kept = [s for s in base["settings"]["splits"] if s not in new]
+    merged["settings"]["splits"] = [s for s in ("train", "test") if s in kept + new]
+    for key in ("splits", "episodes"):
+        merged[key] = {s: merged[key][s] for s in kept} | json.loads(json.dumps(extra[key]))
+    modes = set(base.get("instructions", {})) | set(extra.get("instructions", {}))
+    if modes:
+        merged["instructions"] = {}
+        for mode in sorted(modes):
+            old = base.get("instructions", {}).get(mode, {})
+            add = extra.get("instructions", {}).get(mode, {})
+            splits = {s: b for s, b in old.get("splits", {}).items() if s not in new}
+            merged["instructions"][mode] = {
+                "description": add.get("description", old.get("description", "")),
+                "splits": splits | add.get("splits", {})}
+    for key in ("wall_time_s", "env_steps"):
+        merged["timing"][key] = base["timing"][key] + extra["timing"][key]
+    merged["timing"]["steps_per_s"] = merged["timing"]["env_steps"] / max(
+        merged["timing"]["wall_time_s"], 1e-9)
+    merged["notes"] = [*base["notes"], *extra["notes"],
+                       f"{'+'.join(new)} added on {extra['created_at'][:10]} by "
+                       f"{extra['settings'].get('command', '?')}"]
+    merged["created_at"] = extra["created_at"]
+    return validate_eval(merged)
+
+
 def read_eval(path: str | Path) -> dict[str, Any]:
     """Read and validate eval.json (a file, or a checkpoint / run folder holding one)."""
     path = Path(path)

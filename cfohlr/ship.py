@@ -28,7 +28,7 @@ from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import experimental
-from cfohlr.evaluate import EVAL_FILE, episode_count, evaluate_checkpoint, write_eval
+from cfohlr.evaluate import EVAL_FILE, episode_count, evaluate_checkpoint, read_eval, write_eval
 
 CARD_FILE = "card.md"
 LATENT_FILE = "latent_scores.json"
@@ -271,6 +271,35 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         "",
     ]
     return "\n".join(lines)
+
+
+def refresh_card(folder: str | Path) -> Path:
+    """Rewrite a shipped checkpoint's card.md from its files as they are now (eval.json after
+    `cfohlr evaluate --merge`, latent_scores.json), keeping the machine it names. Returns it."""
+    folder = ckpt_io.resolve(folder)
+    old = (folder / CARD_FILE).read_text()
+    machine = next((line.split("|")[2].strip() for line in old.splitlines()
+                    if line.startswith("| machine |")), "unknown")
+    report = read_eval(folder)
+    latent_file = folder / LATENT_FILE
+    latents = json.loads(latent_file.read_text()) if latent_file.exists() else None
+    settings = report["settings"]
+    split = "both" if len(settings["splits"]) == 2 else settings["splits"][0]
+    eval_command = (f"cfohlr evaluate {shlex.quote(report['checkpoint']['path'])} --split {split} "
+                    f"--goals {settings['goals']}"
+                    + ("" if settings["deterministic"] else " --stochastic")
+                    + ("" if settings["seeds"] == [0] else
+                       " --seeds " + " ".join(str(x) for x in settings["seeds"]))
+                    + " --no-write")
+    ck = ckpt_io.load(folder, device="cpu")
+    card = write_card(ck, report, folder, name=folder.name, machine=machine,
+                      eval_command=eval_command, latents=latents)
+    if card_numbers(card) != eval_numbers(report):
+        raise ShipError("internal error: the card's table does not match eval.json")
+    tmp = folder / f".{CARD_FILE}.tmp"
+    tmp.write_text(card)
+    os.replace(tmp, folder / CARD_FILE)
+    return folder / CARD_FILE
 
 
 # --------------------------------------------------------------------------------------------

@@ -324,3 +324,37 @@ def test_instruction_ablations_are_reported_beside_the_own(tmp_path):
     with pytest.raises(EvaluationError, match="does not read the instruction"):
         evaluate_checkpoint(ungated, goals=1, horizon=5, progress=False, write=False,
                             instructions=["constant"])
+
+
+def test_merge_adds_a_split_to_eval_json_and_refuses_unlike_settings(tmp_path, capsys):
+    """`--merge`: a train-split run joins the shipped test-split eval.json (the report then shows
+    both); other goals are refused in one line and the file stays as it was."""
+    ck = make_checkpoint(tmp_path / "run" / "checkpoint")
+    assert main([str(ck), "--goals", "2", "--horizon", "5", "--quiet", "--split", "test"]) == 0
+    own = ck / "eval.json"
+    test_only = read_eval(own)
+    assert main([str(ck), "--goals", "2", "--horizon", "5", "--quiet", "--split", "train",
+                 "--merge"]) == 0
+    merged = read_eval(own)
+    assert merged["settings"]["splits"] == ["train", "test"]
+    assert merged["splits"]["test"] == test_only["splits"]["test"]
+    assert merged["episodes"]["test"] == test_only["episodes"]["test"]
+    train_run = list(evaluate_mod.evals_dir(ck).glob("train-*.json"))  # the run itself
+    assert len(train_run) == 1
+    assert read_eval(train_run[0])["splits"]["train"] == merged["splits"]["train"]
+    assert merged["timing"]["env_steps"] == 2 * test_only["timing"]["env_steps"]  # 2 goals each
+    assert "train added on" in merged["notes"][-1]
+    capsys.readouterr()
+    before = own.read_bytes()
+    assert main([str(ck), "--goals", "1", "--horizon", "5", "--quiet", "--split", "train",
+                 "--merge"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot merge evaluations with different goals" in err and "Traceback" not in err
+    assert own.read_bytes() == before
+
+
+def test_merge_refuses_other_weights(report):
+    other = copy.deepcopy(report)
+    other["checkpoint"]["env_steps"] += 1
+    with pytest.raises(EvaluationError, match="different weights"):
+        evaluate_mod.merge_evaluations(report, other)

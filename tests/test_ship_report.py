@@ -452,3 +452,18 @@ def test_card_names_the_vae_objective(shipped: Path) -> None:
     assert "ELBO: reconstruction" in row and "KL" in row
     old = dataclasses.replace(ck.cfg, vae=dataclasses.replace(ck.cfg.vae, reconstruction="mean"))
     assert "averaged over the decoded transitions" in ship.objective_text(old)
+
+
+def test_merging_the_train_split_rewrites_the_card(shipped: Path, tmp_path: Path) -> None:
+    """`cfohlr evaluate --merge` on a shipped (test-split) checkpoint: eval.json gains the train
+    split, and the card, rewritten, says what eval.json says and keeps its machine."""
+    folder = tmp_path / "smoke-varibad-s0"
+    shutil.copytree(shipped, folder)
+    assert cli.main(["evaluate", str(folder), "--split", "train", "--goals", "2", "--merge",
+                     "--quiet"]) == 0
+    report = read_eval(folder)
+    assert report["settings"]["splits"] == ["train", "test"]
+    card = (folder / ship.CARD_FILE).read_text()
+    assert ship.card_numbers(card) == ship.eval_numbers(report)
+    assert {k.split("/")[0] for k in ship.card_numbers(card)} == {"train", "test"}
+    assert "| machine | a test machine |" in card and "--split both --goals 2" in card

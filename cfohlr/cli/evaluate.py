@@ -21,10 +21,13 @@ from cfohlr.evaluate import (
     format_table,
     group_reports,
     instruction_lines,
+    merge_evaluations,
+    read_eval,
     store_evaluation,
     write_eval,
 )
 from cfohlr.rollout import TaskSelectionError
+from cfohlr.ship import CARD_FILE, refresh_card
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,14 +64,32 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None,
                         help="write the evaluation to this file instead of evals/ (one "
                              "checkpoint only; naming the checkpoint's eval.json replaces it)")
+    parser.add_argument("--merge", action="store_true",
+                        help="add this run's splits to the checkpoint's eval.json (or --out's "
+                             "file) instead of leaving it as it is: same goals, seeds, policy "
+                             "and horizon; a split evaluated again replaces its numbers. The "
+                             "run is stored in evals/ as well")
     parser.add_argument("--no-write", action="store_true", help="write no evaluation file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
-def _write(report: dict, out: str | None) -> None:
-    """Store the run (evals/, or --out) and say where, and what it measured."""
+def _write(report: dict, out: str | None, merge: bool = False) -> None:
+    """Store the run (evals/, or --out; with merge, evals/ and its splits added to eval.json or
+    --out) and say where, and what it measured."""
     folder = Path(report["checkpoint"]["path"])
+    if merge:
+        target = Path(out) if out is not None else folder / EVAL_FILE
+        # Merge first: a refused merge (other settings) must not leave a new eval.json behind.
+        merged = merge_evaluations(read_eval(target), report) if target.exists() else report
+        written = [store_evaluation(folder, report)]
+        written.append(write_eval(target, merged))
+        if target == folder / EVAL_FILE and (folder / CARD_FILE).exists():
+            written.append(refresh_card(folder))  # a shipped checkpoint: its card shows both
+        for file in written:
+            what = "" if file.suffix != ".json" else f" ({describe_evaluation(read_eval(file))})"
+            print(f"wrote {file}{what}", file=sys.stderr)
+        return
     if out is not None:
         written = [write_eval(out, report)]
     else:
@@ -86,6 +107,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if args.out is not None and (args.no_write or len(args.checkpoints) != 1):
         parser.error("--out takes one checkpoint and no --no-write")
+    if args.merge and args.no_write:
+        parser.error("--merge writes into eval.json: drop --no-write")
     command = "cfohlr evaluate " + " ".join(shlex.quote(a) for a in argv)
     reports = []
     try:
@@ -99,7 +122,7 @@ def main(argv: list[str]) -> int:
             for note in report["notes"]:
                 print(f"note: {note}", file=sys.stderr)
             if not args.no_write:
-                _write(report, args.out)
+                _write(report, args.out, args.merge)
             reports.append(report)
         summaries = []
         for group in group_reports(reports).values():
