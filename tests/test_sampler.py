@@ -237,6 +237,38 @@ def test_workers_leave_sigint_and_sigterm_to_the_trainer(mix):
             assert s.step(np.zeros((4, 4))).next_obs.shape == (4, s.obs_dim)
 
 
+def test_a_suspended_run_carries_on_after_it_is_resumed(mix, monkeypatch):
+    """Ctrl-Z / SIGSTOP of trainer and workers for longer than the hang timeout, then SIGCONT
+    (the trainer first): the time stopped is not the workers' delay, so the step completes.
+    A worker that stays stopped still fails the step after the timeout."""
+    import subprocess
+
+    from cfohlr.tasks import sampler as sampler_mod
+
+    monkeypatch.setattr(sampler_mod, "_STEP_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(sampler_mod, "_WAIT_SLICE_S", 0.2)
+    monkeypatch.setattr(sampler_mod, "_OVERSLEEP_S", 0.5)
+    with Sampler(4, 2, 50, 2) as s:
+        s.set_tasks(mix)
+        s.reset()
+        workers = s.worker_pids()
+        for pid in workers:
+            os.kill(pid, signal.SIGSTOP)  # they cannot answer the step until resumed
+        ids = " ".join(str(p) for p in workers)
+        script = (f"sleep 0.3; kill -STOP {os.getpid()}; sleep 2.5; kill -CONT {os.getpid()}; "
+                  f"sleep 0.3; kill -CONT {ids}")
+        resumer = subprocess.Popen(["bash", "-c", script])
+        try:
+            assert s.step(np.zeros((4, 4))).next_obs.shape == (4, s.obs_dim)
+        finally:
+            resumer.wait()
+            for pid in workers:
+                os.kill(pid, signal.SIGCONT)
+        os.kill(workers[0], signal.SIGSTOP)
+        with pytest.raises(SamplerError, match="did not answer within 1 s"):
+            s.step(np.zeros((4, 4)))  # the failed sampler kills its workers, stopped or not
+
+
 @pytest.mark.parametrize("mid_step", [False, True])
 def test_killed_worker_raises(mix, mid_step):
     s = Sampler(4, 2, 50, 2)

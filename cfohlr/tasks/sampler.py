@@ -50,6 +50,9 @@ MAX_PATH_LENGTH = 500
 # Building an env costs ~150 ms, so a first set_tasks of many classes takes seconds.
 _STEP_TIMEOUT_S = 60.0
 _SET_TASKS_TIMEOUT_S = 600.0
+_WAIT_SLICE_S = 1.0
+_OVERSLEEP_S = 1.0
+"""A wait that returns this much later than its timeout counts as a suspension, not a delay."""
 
 
 class SamplerError(RuntimeError):
@@ -616,7 +619,14 @@ class Sampler:
             if remaining <= 0:
                 names = ", ".join(self._describe(w) for w in pending)
                 self._fail(f"{names} did not answer within {timeout:.0f} s")
-            ready = mp_connection.wait(list(pending.values()) + list(sentinels), remaining)
+            # Waits of at most _WAIT_SLICE_S: one that returns much later than asked means this
+            # process was suspended (Ctrl-Z, SIGSTOP, a laptop's sleep), and that time is not
+            # the workers' delay: they get the whole timeout again, so a resumed run carries on.
+            asked = min(remaining, _WAIT_SLICE_S)
+            began = time.monotonic()
+            ready = mp_connection.wait(list(pending.values()) + list(sentinels), asked)
+            if time.monotonic() - began - asked > _OVERSLEEP_S:
+                deadline = time.monotonic() + timeout
             for w, conn in list(pending.items()):
                 if conn in ready:
                     try:
