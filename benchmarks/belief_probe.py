@@ -62,7 +62,12 @@ def collect(ck: ckpt_io.Checkpoint, split: str, goals: int
 def ridge_error(x_fit: np.ndarray, y_fit: np.ndarray, x: np.ndarray, y: np.ndarray,
                 strength: float) -> float:
     """Mean Euclidean error on (x, y) of ridge y ~ [x, 1] fit on (x_fit, y_fit), x standardised."""
-    mu, sd = x_fit.mean(0), x_fit.std(0) + 1e-6
+    # Inputs (nearly) constant on the fit goals carry nothing to fit, and standardising them
+    # would blow up their test values (a saturated GRU unit): leave them out.
+    sd = x_fit.std(0)
+    keep = sd > 1e-4 * max(float(sd.max()), 1e-12)
+    x_fit, x, sd = x_fit[:, keep], x[:, keep], sd[keep]
+    mu = x_fit.mean(0)
     a = np.hstack([(x_fit - mu) / sd, np.ones((len(x_fit), 1))])
     b = np.hstack([(x - mu) / sd, np.ones((len(x), 1))])
     reg = strength * np.eye(a.shape[1])
