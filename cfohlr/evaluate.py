@@ -392,7 +392,8 @@ def merge_evaluations(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, 
     kept = [s for s in base["settings"]["splits"] if s not in new]
     merged["settings"]["splits"] = [s for s in ("train", "test") if s in kept + new]
     for key in ("splits", "episodes"):
-        merged[key] = {s: merged[key][s] for s in kept} | json.loads(json.dumps(extra[key]))
+        both = {s: merged[key][s] for s in kept} | json.loads(json.dumps(extra[key]))
+        merged[key] = {s: both[s] for s in merged["settings"]["splits"]}  # train, then test
     modes = set(base.get("instructions", {})) | set(extra.get("instructions", {}))
     if modes:
         merged["instructions"] = {}

@@ -246,7 +246,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
     for note in report.get("notes", []):
         lines.append(f"Note: {note}")
         lines.append("")
-    lines += ["Reproduce (prints the table; drop `--no-write` to rewrite eval.json):", "",
+    lines += ["Reproduce (prints the table; without `--no-write` the run is kept in evals/):", "",
               "```bash", eval_command, "```", ""]
     if latents is not None:
         scores = latents["scores"]
