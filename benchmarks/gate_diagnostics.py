@@ -7,8 +7,8 @@ For each checkpoint with an instruction gate (cfohlr, no_hlc) it prints:
   embeddings of the train classes (off-diagonal mean, min, max);
 - the gate logits W e at initialisation (the same seed's fresh agent) and after training: their
   spread within a class (std over the K experts) and the relative change of W;
-- the gates: mean entropy over the train classes (uniform: log K) and mean pairwise total
-  variation;
+- the gates (with the checkpoint's logit scale): mean entropy over the train classes (uniform:
+  log K) and mean pairwise total variation; the mean entropy over all classes, test included;
 - whether the experts compute different things: on the states of one short meta-episode per
   train class (mean actions, --steps per rollout), the mean distance of each expert's output from
   the experts' mean, relative to that mean's norm (0: all experts alike, so the gate has nothing
@@ -73,9 +73,12 @@ def main() -> None:
         fresh, _, _ = build_modules(ck.cfg, **{k: int(ck.meta[k]) for k in
                                                ("obs_dim", "act_dim", "instr_dim", "n_components")})
         w0, w = fresh.gate.proj.weight.detach(), agent.gate.proj.weight.detach()
+        scale = agent.gate.logit_scale  # the gate's logits are scale * W e
+        every = [c for c in (*classes, *bench.test_classes) if c in instr]
         with torch.no_grad():
-            logits0, logits = e @ w0.T, e @ w.T                                       # (C, K)
+            logits0, logits = scale * e @ w0.T, scale * e @ w.T                       # (C, K)
             g0, g = gate_metrics(torch.softmax(logits0, -1)), gate_metrics(torch.softmax(logits, -1))
+            g_all = gate_metrics(agent.gate_weights(torch.stack([instr[c] for c in every])))
         K = w.shape[0]
         print(f"{path} ({ck.cfg.variant}, {ck.meta.get('env_steps'):,} env steps, K = {K}, "
               f"{len(classes)} train classes)")
@@ -87,7 +90,10 @@ def main() -> None:
         print(f"  gate entropy (log K = {np.log(K):.3f}): init {g0['gate/entropy_mean']:.3f}, "
               f"trained {g['gate/entropy_mean']:.3f}; pairwise TV: init "
               f"{g0.get('gate/tv_mean', float('nan')):.3f}, trained "
-              f"{g.get('gate/tv_mean', float('nan')):.3f}")
+              f"{g.get('gate/tv_mean', float('nan')):.3f}" + (f" (logit scale {scale:g})"
+                                                                if scale != 1.0 else ""))
+        print(f"  over all {len(every)} classes (train and test): trained entropy "
+              f"{g_all['gate/entropy_mean']:.3f} = {g_all['gate/entropy_mean'] / np.log(K):.2f} log K")
         obs, feat, rows = visited(ck, bench, instr, args.steps)
         with torch.no_grad():
             outs = agent.experts(obs)                                                  # (K, N, M)
