@@ -263,6 +263,17 @@ def test_report_says_when_nothing_succeeds(shipped: Path, tmp_path: Path) -> Non
     text, _ = report.build_report(base, tmp_path / "results.md")
     assert "No variant succeeds on any test task in any rollout" in text
     assert "Highest test rollout-2" not in text
+    for name, r2 in (("a", 0.1), ("b", 0.4)):  # a train split where something is learned
+        rep = read_eval(base / name)
+        rep["settings"]["splits"] = ["train", "test"]
+        rep["splits"] = {"train": copy.deepcopy(rep["splits"]["test"]), **rep["splits"]}
+        rep["episodes"] = {"train": rep["episodes"]["test"], **rep["episodes"]}
+        for score in [*rep["splits"]["train"]["classes"].values(), rep["splits"]["train"]["mean"]]:
+            score["success"][-1] = r2
+        write_eval(base / name / "eval.json", rep)
+    text, _ = report.build_report(base, tmp_path / "results.md")
+    assert "No variant succeeds on any test task in any rollout" in text
+    assert "Highest train rollout-2 success: cfohlr at 40.0% (1 seed)." in text
 
 
 def test_report_keeps_an_oracle_apart_and_says_what_it_measures(shipped: Path, tmp_path: Path) -> None:

@@ -99,6 +99,13 @@ def honest_reading(groups: Sequence[Group]) -> list[str]:
         b = max(lat, key=lambda v: (lat[v].estimate, -variant_rank(v)[0]))
         out.append(f"Highest latent silhouette by task class: {b} ({lat[b].estimate:+.3f}); "
                    "a clustering score of the task latents, not a success measure.")
+    if (split == "test" and len(groups) > 1
+            and all("train" in g.summary["splits"] for g in groups)):
+        # ML10's test tasks may all fail at these budgets while the trained-on tasks show what
+        # was learned: the same ranking on the train split, said as such.
+        train_r2 = {g.variant: g.interval("train", 2) for g in groups}
+        if any(ci.estimate > 0 for ci in train_r2.values()):
+            out += _ranking(train_r2, seeds, "train")
     if groups[0].benchmark == "ml10" and split == "test":
         best_r2 = max(r2[v].estimate for v in r2)
         anchors = ", ".join(f"{n} {p:.1f}%" for n, p in ANCHORS_ML10_TEST)
