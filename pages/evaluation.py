@@ -134,3 +134,7 @@ if ablated:
     table(evaluation.instruction_rows(ablated, split_shown),
           stem(None, who, "instructions", split_shown), key="eval-instructions", dataframe=True,
           index=False)
+    with st.expander("Per task class (rollout 2)"):
+        table(evaluation.instruction_class_rows(ablated, split_shown),
+              stem(None, who, "instructions-per-class", split_shown),
+              key="eval-instructions-classes", dataframe=True, index=False)

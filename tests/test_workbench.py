@@ -770,4 +770,7 @@ def test_evaluation_page_shows_instruction_ablations(monkeypatch: pytest.MonkeyP
     frames = [d.value for d in at.dataframe]
     modes = next(f["instructions"].tolist() for f in frames if "instructions" in f.columns)
     assert modes == ["own", "constant"]
+    per_class = next(f for f in frames if "task class" in f.columns)
+    assert list(per_class.columns) == ["checkpoint", "task class", "own r2 %", "constant r2 %"]
+    assert per_class["task class"].tolist() == ["reach-v3"]
 

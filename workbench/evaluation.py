@@ -135,6 +135,26 @@ def instruction_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str
     return rows
 
 
+def instruction_class_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str,
+                           rollout: int = 2) -> list[dict[str, str]]:
+    """Per checkpoint and task class: success % of rollout `rollout` with the own instructions
+    and with each ablation, side by side (a mean over classes can hide a gate that helps one
+    class and hurts another)."""
+    rows = []
+    for e, ablations in ablated:
+        if split not in e.report["splits"]:
+            continue
+        blocks = {"own": e.report["splits"][split]["classes"],
+                  **{m: a["splits"][split]["classes"] for m, a in ablations.items()
+                     if split in a["splits"]}}
+        for c in blocks["own"]:
+            row = {"checkpoint": label(e.path), "task class": c}
+            row |= {f"{mode} r{rollout} %": f"{100 * b[c]['success'][rollout - 1]:.1f}"
+                    for mode, b in blocks.items() if c in b}
+            rows.append(row)
+    return rows
+
+
 def comparison_figure(summaries_: Sequence[dict[str, Any]], split: str,
                       metric: str = "max") -> go.Figure:
     """Success rate (%) per task class, one bar per variant, error bars the 95% interval."""
