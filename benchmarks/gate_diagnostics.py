@@ -74,7 +74,7 @@ def main() -> None:
                                                ("obs_dim", "act_dim", "instr_dim", "n_components")})
         w0, w = fresh.gate.proj.weight.detach(), agent.gate.proj.weight.detach()
         scale = agent.gate.logit_scale  # the gate's logits are scale * W e
-        every = [c for c in (*classes, *bench.test_classes) if c in instr]
+        every = bench.categories  # train classes, then the test classes
         with torch.no_grad():
             logits0, logits = scale * e @ w0.T, scale * e @ w.T                       # (C, K)
             g0, g = gate_metrics(torch.softmax(logits0, -1)), gate_metrics(torch.softmax(logits, -1))

@@ -362,6 +362,11 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("vae", "kl_to"): "prior",
     ("vae", "contrastive_mean"): "pooled",
     ("vae", "similarity"): "cosine",
+    # Before the ray backend and the two overlap options, every run stepped locally in lock-step:
+    ("env", "backend"): "local",
+    ("env", "ray_actors"): 0,
+    ("env", "double_buffer"): False,
+    ("train", "overlap_vae"): False,
 }
 
 # Research levers deleted in the redesign (docs/notebook/README.md says what each did), with the

@@ -29,6 +29,7 @@ Success values are fractions in [0, 1]; returns are raw Meta-World rewards summe
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -387,13 +388,13 @@ def merge_evaluations(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, 
             "cannot merge evaluations with different " + ", ".join(differ) + " ("
             + "; ".join(f"{k} {base['settings'].get(k)!r} vs {extra['settings'].get(k)!r}"
                         for k in differ) + "): evaluate with the eval.json's settings")
-    merged = json.loads(json.dumps(base))
+    merged = copy.deepcopy(base)
     new = extra["settings"]["splits"]
-    kept = [s for s in base["settings"]["splits"] if s not in new]
-    merged["settings"]["splits"] = [s for s in ("train", "test") if s in kept + new]
+    order = [s for s in ("train", "test") if s in base["settings"]["splits"] or s in new]
+    merged["settings"]["splits"] = order
     for key in ("splits", "episodes"):
-        both = {s: merged[key][s] for s in kept} | json.loads(json.dumps(extra[key]))
-        merged[key] = {s: both[s] for s in merged["settings"]["splits"]}  # train, then test
+        both = merged[key] | copy.deepcopy(extra[key])  # extra's numbers for a split in both
+        merged[key] = {s: both[s] for s in order}
     modes = set(base.get("instructions", {})) | set(extra.get("instructions", {}))
     if modes:
         merged["instructions"] = {}

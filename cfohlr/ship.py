@@ -270,7 +270,19 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         "paper-level result, and they do not test the paper's claims.",
         "",
     ]
-    return "\n".join(lines)
+    card = "\n".join(lines)
+    if card_numbers(card) != eval_numbers(report):  # the card must say what eval.json says
+        raise ShipError("internal error: the card's table does not match eval.json")
+    return card
+
+
+def _reproduce_command(path: str, split: str, goals: int, deterministic: bool = True,
+                       seeds: list[int] | None = None) -> str:
+    """The card's `cfohlr evaluate ... --no-write` line that reprints its table."""
+    return (f"cfohlr evaluate {shlex.quote(path)} --split {split} --goals {goals}"
+            + ("" if deterministic else " --stochastic")
+            + ("" if seeds in (None, [0]) else " --seeds " + " ".join(str(x) for x in seeds))
+            + " --no-write")
 
 
 def refresh_card(folder: str | Path) -> Path:
@@ -285,17 +297,11 @@ def refresh_card(folder: str | Path) -> Path:
     latents = json.loads(latent_file.read_text()) if latent_file.exists() else None
     settings = report["settings"]
     split = "both" if len(settings["splits"]) == 2 else settings["splits"][0]
-    eval_command = (f"cfohlr evaluate {shlex.quote(report['checkpoint']['path'])} --split {split} "
-                    f"--goals {settings['goals']}"
-                    + ("" if settings["deterministic"] else " --stochastic")
-                    + ("" if settings["seeds"] == [0] else
-                       " --seeds " + " ".join(str(x) for x in settings["seeds"]))
-                    + " --no-write")
+    eval_command = _reproduce_command(report["checkpoint"]["path"], split, settings["goals"],
+                                      settings["deterministic"], settings["seeds"])
     ck = ckpt_io.load(folder, device="cpu")
     card = write_card(ck, report, folder, name=folder.name, machine=machine,
                       eval_command=eval_command, latents=latents)
-    if card_numbers(card) != eval_numbers(report):
-        raise ShipError("internal error: the card's table does not match eval.json")
     tmp = folder / f".{CARD_FILE}.tmp"
     tmp.write_text(card)
     os.replace(tmp, folder / CARD_FILE)
@@ -358,8 +364,7 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
             ck = ckpt_io.load(tmp, device="cpu")
         except ckpt_io.CheckpointError as e:
             raise ShipError(f"the copy of {src} does not load: {e}") from None
-        eval_command = (f"cfohlr evaluate {shlex.quote(out.as_posix())} --split {split} "
-                        f"--goals {goals} --no-write")
+        eval_command = _reproduce_command(out.as_posix(), split, goals)
         report = evaluate_checkpoint(ck, split=split, goals=goals, progress=progress, write=False,
                                      command=eval_command)
         report["checkpoint"]["path"] = out.as_posix()  # where it lives once shipped, not tmp
@@ -380,8 +385,6 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
         card = write_card(ck, report, tmp, name=out.name, machine=machine or machine_description(),
                           eval_command=eval_command, latents=lat_block)
         (tmp / CARD_FILE).write_text(card)
-        if card_numbers(card) != eval_numbers(report):  # the card must say what eval.json says
-            raise ShipError("internal error: the card's table does not match eval.json")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -82,13 +82,12 @@ def _write(report: dict, out: str | None, merge: bool = False) -> None:
         target = Path(out) if out is not None else folder / EVAL_FILE
         # Merge first: a refused merge (other settings) must not leave a new eval.json behind.
         merged = merge_evaluations(read_eval(target), report) if target.exists() else report
-        written = [store_evaluation(folder, report)]
-        written.append(write_eval(target, merged))
+        lines = [f"{store_evaluation(folder, report)} ({describe_evaluation(report)})",
+                 f"{write_eval(target, merged)} ({describe_evaluation(merged)})"]
         if target == folder / EVAL_FILE and (folder / CARD_FILE).exists():
-            written.append(refresh_card(folder))  # a shipped checkpoint: its card shows both
-        for file in written:
-            what = "" if file.suffix != ".json" else f" ({describe_evaluation(read_eval(file))})"
-            print(f"wrote {file}{what}", file=sys.stderr)
+            lines.append(str(refresh_card(folder)))  # a shipped checkpoint: its card shows both
+        for line in lines:
+            print(f"wrote {line}", file=sys.stderr)
         return
     if out is not None:
         written = [write_eval(out, report)]

@@ -31,9 +31,6 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
 _NOT_A_SETTING = {"variant", "seed", "device", "train.checkpoint_every", "train.torch_threads",
                   "train.update_threads", "env.n_workers", "env.backend", "env.ray_actors",
                   "env.double_buffer"}
-# Fields added later whose absence from an older config.json means this value (the behaviour
-# before the field existed), so an older run does not read as trained differently.
-_ABSENT_MEANS = {"train.overlap_vae": False}
 
 
 def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
@@ -48,11 +45,6 @@ def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
                     full = key if name is None else f"{key}.{name}"
                     flat.setdefault(full, {})[m.name] = v
     n = sum(len(g.members) for g in groups)
-    for key, value in _ABSENT_MEANS.items():
-        if key in flat:
-            for g in groups:
-                for m in g.members:
-                    flat[key].setdefault(m.name, value)
     return {k: v for k, v in flat.items() if k not in _NOT_A_SETTING
             and (len(v) < n or len({json.dumps(x, sort_keys=True) for x in v.values()}) > 1)}
 
