@@ -367,6 +367,13 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("env", "ray_actors"): 0,
     ("env", "double_buffer"): False,
     ("train", "overlap_vae"): False,
+    ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
+}
+
+# Levers that became core options: (lever, field) -> (section, name). A config.json written while
+# the option was a lever keeps its value.
+_GRADUATED: dict[tuple[str, str], tuple[str, str]] = {
+    ("gate_scale", "logit_scale"): ("model", "gate_logit_scale"),
 }
 
 # Research levers deleted in the redesign (docs/notebook/README.md says what each did), with the
@@ -388,6 +395,16 @@ def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
     """A config.json of an older checkpoint in today's layout: the options it predates set to
     what it used, experimental options moved under "experimental". Raises CheckpointError for a
     checkpoint trained with a lever that was deleted."""
+    experimental = data.get("experimental")
+    for (lever_name, option), (section, name) in _GRADUATED.items():
+        settings = experimental.get(lever_name) if isinstance(experimental, dict) else None
+        part = data.get(section)
+        if isinstance(settings, dict) and isinstance(part, dict) and option in settings:
+            part.setdefault(name, settings[option])
+        if isinstance(experimental, dict) and isinstance(settings, dict):
+            settings.pop(option, None)
+            if not settings:
+                experimental.pop(lever_name)
     for (section, name), value in _ADDED_OPTIONS.items():
         part = data.get(section)
         if isinstance(part, dict) and name not in part:

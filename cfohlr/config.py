@@ -85,6 +85,10 @@ class ModelConfig:
     """Also reconstruct s_{t+1} (VariBAD Meta-World setting: reward and state)."""
     n_experts: int = 4
     """K skill experts of the coarse policy (paper is vague; ours: 4, see docs/method.md)."""
+    gate_logit_scale: float = 30.0
+    """s in the expert gate alpha = softmax(s W e(instruction)): eq. 4 is s = 1; ours: 30, a gate
+    temperature, because W e spreads over the experts by ~0.02 at initialisation (docs/method.md,
+    "Why the gates stay flat")."""
     expert_hidden: tuple[int, ...] = (128, 128)
     """Hidden sizes of each expert MLP over the state embedding (ours)."""
     moe_dim: int = 64
@@ -288,8 +292,11 @@ def _presets() -> dict[str, Config]:
     ml1 = Config(
         # One class in 1.5M steps (ours): 5 envs make 300 PPO iterations instead of 150, clip 0.2
         # lets each move further, and 4 VAE updates per 5k steps keep the VAE schedule's ratio
-        # (docs/method.md); ML10 keeps SDVT's.
+        # (docs/method.md); ML10 keeps SDVT's. One class has one instruction, so the gate is a
+        # constant mix with no classes to tell apart: eq. 4 as printed (s = 1), as the ML1 results
+        # were measured.
         env=EnvConfig(benchmark="ml1", ml1_class="reach-v3", n_envs=5, instances_per_category=5),
+        model=_replace(base.model, gate_logit_scale=1.0),
         ppo=_replace(base.ppo, minibatches=8, clip=0.2),
         vae=_replace(base.vae, updates_per_iter=4),
         train=TrainConfig(total_env_steps=1_500_000),
@@ -368,6 +375,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "model.latent_dim": (1, None, False),
     "model.n_components": (0, None, False),
     "model.n_experts": (1, None, False),
+    "model.gate_logit_scale": (0, None, True),
     "model.moe_dim": (1, None, False),
     "model.hyper_hidden": (1, None, False),
     "ppo.lr": (0, None, True),

@@ -184,6 +184,13 @@ def objective_text(cfg: Any) -> str:
     return text
 
 
+def gate_text(cfg: Any) -> str:
+    """The coarse policy's gate, in words, from a Config (the card's row)."""
+    s = cfg.model.gate_logit_scale
+    form = "eq. 4 as printed" if s == 1 else "eq. 4 with a logit scale, `--model.gate-logit-scale`"
+    return f"alpha = softmax({s:g} x W e(instruction)) over {cfg.model.n_experts} experts ({form})"
+
+
 def _last_progress(folder: Path) -> dict[str, str]:
     import csv
 
@@ -223,6 +230,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"| seed | {meta.get('seed')} |",
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
         f"| VAE objective | {objective_text(cfg)} |",
+        *([f"| expert gate | {gate_text(cfg)} |"] if cfg.use_c2f else []),
         *[f"| {field} | {text} |" for field, text in experimental.card_rows(cfg.experimental)],
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",

@@ -86,6 +86,7 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
 
     def old_layout(data):
         del data["ppo"]["norm_belief"]
+        del data["model"]["gate_logit_scale"]
         del data["experimental"]
         data["env"] |= {"hide_objects": False, "goal_observable": False}
         for name in ("reconstruction", "kl_to", "contrastive_mean", "similarity"):
@@ -115,10 +116,32 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
         "mean", "prior", "pooled")  # the objective it was trained with
     assert ck.cfg.experimental.encoder_freeze.at_env_steps == 1000
     assert ck.cfg.experimental.oracle.goal_observable is False
+    assert ck.cfg.model.gate_logit_scale == 1.0  # eq. 4 as printed, before the scale existed
     assert torch.equal(ck.agent.task_decoder.goal_mean, old_agent.task_decoder.goal_mean)
     a0, _ = actions_of(old_agent.eval(), obs_rms, old_cfg, 0)
     a1, _ = actions_of(ck.agent, ck.obs_rms, old_cfg, 0)
     assert torch.equal(a0, a1)
+
+
+def test_a_graduated_lever_keeps_its_value_in_the_core_option(tmp_path):
+    """A run trained while the gate scale was a lever (experimental.gate_scale.logit_scale) loads
+    with model.gate_logit_scale set to it, and its gate gives the same weights."""
+    cfg, meta, agent, obs_rms, scaler = make("cfohlr")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, gate_logit_scale=7.0))
+    torch.manual_seed(0)
+    agent, _, _ = build_modules(cfg, **{k: meta[k] for k in SIZES})
+    ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
+
+    def lever_layout(data):
+        del data["model"]["gate_logit_scale"]
+        data["experimental"]["gate_scale"] = {"logit_scale": 7.0}
+
+    _rewrite_config(tmp_path / "ck", lever_layout)
+    ck = ckpt_io.load(tmp_path / "ck")
+    assert ck.cfg.model.gate_logit_scale == 7.0 and ck.agent.gate.logit_scale == 7.0
+    assert not hasattr(ck.cfg.experimental, "gate_scale")
+    instr = torch.nn.functional.normalize(torch.randn(3, meta["instr_dim"]), dim=-1)
+    assert torch.equal(ck.agent.gate_weights(instr), agent.gate_weights(instr))
 
 
 def test_checkpoint_trained_with_a_deleted_lever_is_refused_in_one_line(tmp_path):

@@ -694,19 +694,17 @@ def test_vae_buffer_keeps_the_goals_through_sampling_and_resume_state() -> None:
     assert plain.sample(4).task_goal is None
 
 
-def test_gate_scale_lever_multiplies_the_logits() -> None:
-    """experimental.gate_scale: alpha = softmax(s W e); s = 1 is eq. 4 and the default."""
-    from cfohlr.experimental import gate_scale
-
-    plain = make_agent("cfohlr", seed=3)
+def test_gate_logit_scale_multiplies_the_logits() -> None:
+    """model.gate_logit_scale: alpha = softmax(s W e); s = 1 is eq. 4 as printed, 30 the default."""
     base = small_cfg("cfohlr")
-    cfg = dataclasses.replace(base, experimental=dataclasses.replace(
-        base.experimental, gate_scale=gate_scale.Settings(10.0)))
-    torch.manual_seed(3)
-    scaled = Agent(cfg, OBS, ACT, INSTR, 3)
+    assert base.model.gate_logit_scale == 30.0
+    gates = {}
+    for s in (1.0, 10.0):
+        torch.manual_seed(3)
+        cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, gate_logit_scale=s))
+        gates[s] = Agent(cfg, OBS, ACT, INSTR, 3)
     instr = F.normalize(torch.randn(5, INSTR), dim=-1)
-    w = plain.gate.proj.weight
-    assert torch.equal(w, scaled.gate.proj.weight)  # the same weights for a seed
-    torch.testing.assert_close(plain.gate_weights(instr), torch.softmax(instr @ w.T, -1))
-    torch.testing.assert_close(scaled.gate_weights(instr), torch.softmax(10.0 * instr @ w.T, -1))
-    assert gate_scale.label(gate_scale.Settings()) is None
+    w = gates[1.0].gate.proj.weight
+    assert torch.equal(w, gates[10.0].gate.proj.weight)  # the same weights for a seed
+    torch.testing.assert_close(gates[1.0].gate_weights(instr), torch.softmax(instr @ w.T, -1))
+    torch.testing.assert_close(gates[10.0].gate_weights(instr), torch.softmax(10.0 * instr @ w.T, -1))

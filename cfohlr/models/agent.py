@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from cfohlr.config import Config
-from cfohlr.experimental import gate_scale, task_decoder
+from cfohlr.experimental import task_decoder
 from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
@@ -78,8 +78,7 @@ class Agent(nn.Module):
         self.policy_mlp: MLP | None = None
         if self.use_c2f:
             self.experts = SkillExperts(obs_dim, m.expert_hidden, m.moe_dim, m.n_experts)
-            self.gate = InstructionGate(instr_dim, m.n_experts,
-                                        gate_scale.scale(cfg.experimental.gate_scale))
+            self.gate = InstructionGate(instr_dim, m.n_experts, m.gate_logit_scale)
             self.hypernet = HyperHead(feat_dim, m.moe_dim, act_dim, m.hyper_hidden)
         else:
             self.policy_mlp = MLP(obs_dim + feat_dim, m.policy_hidden, act_dim)

@@ -70,9 +70,9 @@ class SkillExperts(nn.Module):
 
 
 class InstructionGate(nn.Module):
-    """alpha = softmax(s W z_instr) (eq. 4, s = 1): W is a bias-free Linear over the sentence
-    embedding, so the gate is a function of the instruction alone. logit_scale s is the
-    experimental gate temperature (cfohlr.experimental.gate_scale)."""
+    """alpha = softmax(s W z_instr) (eq. 4 is s = 1): W is a bias-free Linear over the sentence
+    embedding, so the gate is a function of the instruction alone. logit_scale s is the gate's
+    temperature (model.gate_logit_scale)."""
 
     def __init__(self, instr_dim: int, n_experts: int, logit_scale: float = 1.0) -> None:
         super().__init__()
