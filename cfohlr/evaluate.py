@@ -21,9 +21,11 @@ written only when there is none, or when asked for by name (cfohlr evaluate --ou
     episodes:   {split: {"task_id": [...], "seed": [...], "success": [[r1..]...], "return": [...]}}
     timing:     wall_time_s, env_steps, steps_per_s
     notes:      [str]  (clamped goal counts, repeated deterministic seeds, ...)
-    instructions (optional): {"shuffled" | "constant": {"description": str, "splits": {...}}}:
-                the same episodes with other instructions for the expert gate (issue: does the
-                instruction matter?); "splits" as above, for the own instructions
+    instructions (optional): {"shuffled" | "constant": {"description": str, "splits": {...},
+                "episodes": {...}}}: the same episodes with other instructions for the expert
+                gate (does the instruction matter?); "splits" and "episodes" as above, in the
+                own instructions' episode order, so the two pair goal by goal (files written
+                before 2026-12-16 lack "episodes")
 Success values are fractions in [0, 1]; returns are raw Meta-World rewards summed over H steps.
 """
 
@@ -296,7 +298,7 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
             other = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress,
                                    instructions=mode)
             report["instructions"][mode] = {"description": INSTRUCTION_DESCRIPTIONS[mode],
-                                            "splits": other.splits}
+                                            "splits": other.splits, "episodes": other.episodes}
             report["timing"]["env_steps"] += int(other.env_steps)
     report = validate_eval(report)
     if write:
@@ -401,10 +403,12 @@ def merge_evaluations(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, 
         for mode in sorted(modes):
             old = base.get("instructions", {}).get(mode, {})
             add = extra.get("instructions", {}).get(mode, {})
-            splits = {s: b for s, b in old.get("splits", {}).items() if s not in new}
             merged["instructions"][mode] = {
-                "description": add.get("description", old.get("description", "")),
-                "splits": splits | add.get("splits", {})}
+                "description": add.get("description", old.get("description", ""))}
+            for key in ("splits", "episodes"):
+                kept = {s: b for s, b in old.get(key, {}).items() if s not in new}
+                if kept or key in add or key == "splits":
+                    merged["instructions"][mode][key] = kept | copy.deepcopy(add.get(key, {}))
     for key in ("wall_time_s", "env_steps"):
         merged["timing"][key] = base["timing"][key] + extra["timing"][key]
     merged["timing"]["steps_per_s"] = merged["timing"]["env_steps"] / max(

@@ -316,6 +316,10 @@ def test_instruction_ablations_are_reported_beside_the_own(tmp_path):
     assert set(again["instructions"]) == {"constant"}
     block = again["instructions"]["constant"]["splits"]["test"]
     assert block["classes"].keys() == report["splits"]["test"]["classes"].keys()
+    episodes = again["instructions"]["constant"]["episodes"]["test"]  # paired with the own ones
+    own = again["episodes"]["test"]
+    assert (episodes["task_id"], episodes["seed"]) == (own["task_id"], own["seed"])
+    assert len(episodes["success"]) == len(own["success"]) == 2 * len(block["classes"])
     assert "constant" in " ".join(evaluate_mod.instruction_lines([report]))
     with pytest.raises(EvaluationError, match="nothing to shuffle"):
         evaluate_checkpoint(path, goals=1, horizon=5, progress=False, write=False,
