@@ -97,3 +97,35 @@ def summarize(values: Sequence[float] | np.ndarray, confidence: float = 0.95,
     if with_iqm:
         out["iqm"] = bootstrap_interval(x, iqm, confidence, n_boot, seed).to_dict()
     return out
+
+
+def nested_bootstrap_interval(runs: Sequence[Sequence[Sequence[float] | np.ndarray]],
+                              confidence: float = 0.95, n_boot: int = 2000,
+                              seed: int = 0) -> Interval:
+    """The mean over runs of the mean over strata of the mean of each stratum's values, and its
+    percentile-bootstrap interval resampling both levels: runs (seeds) with replacement, then
+    each stratum's values (goals of a task class) with replacement within the drawn run.
+    runs[r][k]: the values (1-D, n_rk >= 1) of stratum k in run r; n is the number of runs.
+    With one run only the values are resampled. Deterministic for a seed."""
+    arrays = [[_as_array(v) for v in run] for run in runs]
+    if not arrays or any(not run for run in arrays):
+        raise ValueError("every run needs at least one stratum")
+
+    def estimate(run: list[np.ndarray]) -> float:
+        return float(np.mean([v.mean() for v in run]))
+
+    est = float(np.mean([estimate(run) for run in arrays]))
+    rng = np.random.default_rng(seed)
+    n_runs = len(arrays)
+    # Resampled run means, n_runs * n_boot per run: the j-th run drawn in resample b reads
+    # column j * n_boot + b, so a run drawn twice in one resample gets two independent draws.
+    width = n_runs * n_boot
+    per_run = np.stack([np.mean([v[rng.integers(0, v.size, size=(width, v.size))].mean(axis=1)
+                                 for v in run], axis=0) for run in arrays])  # (runs, width)
+    picks = (rng.integers(0, n_runs, size=(n_boot, n_runs)) if n_runs > 1
+             else np.zeros((n_boot, 1), dtype=int))
+    cols = np.arange(n_runs)[None, :] * n_boot + np.arange(n_boot)[:, None]
+    boots = per_run[picks, cols].mean(axis=1)
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(boots, [alpha, 1.0 - alpha])
+    return Interval(est, float(low), float(high), n_runs, confidence)

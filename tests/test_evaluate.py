@@ -90,6 +90,27 @@ def test_iqm_and_its_bootstrap_interval():
     assert set(s) == {"mean", "iqm", "values"}
 
 
+def test_nested_bootstrap_weights_strata_equally_and_resamples_both_levels():
+    """Estimate: mean over runs of the mean over strata (a class of 1 goal counts as much as one
+    of 3); constant values give a zero-width interval; a run-to-run spread widens it."""
+    from cfohlr.stats import nested_bootstrap_interval
+
+    runs = [[[1.0, 1.0, 1.0], [0.0]], [[0.0, 0.0], [1.0, 0.0]]]
+    ci = nested_bootstrap_interval(runs, seed=1)
+    assert ci.estimate == pytest.approx(np.mean([(1.0 + 0.0) / 2, (0.0 + 0.5) / 2]))
+    assert ci.n == 2 and ci.low <= ci.estimate <= ci.high
+    assert ci == nested_bootstrap_interval(runs, seed=1)  # deterministic for a seed
+    flat = nested_bootstrap_interval([[[0.5, 0.5]], [[0.5]]])
+    assert (flat.low, flat.estimate, flat.high) == pytest.approx((0.5, 0.5, 0.5))
+    goals_only = nested_bootstrap_interval([[[0.0, 1.0] * 10]])  # one run: the goals alone
+    apart = nested_bootstrap_interval([[[0.0, 1.0] * 10], [[0.0, 1.0] * 10]])
+    spread = nested_bootstrap_interval([[[0.0, 0.0] * 10], [[1.0, 1.0] * 10]])
+    assert goals_only.low < 0.5 < goals_only.high
+    assert spread.high - spread.low > apart.high - apart.low  # seeds that disagree: wider
+    with pytest.raises(ValueError):
+        nested_bootstrap_interval([[]])
+
+
 # ------------------------------------------------------------------------------ eval.json
 
 

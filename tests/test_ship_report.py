@@ -489,3 +489,47 @@ def test_merging_the_train_split_rewrites_the_card(shipped: Path, tmp_path: Path
     assert ship.card_numbers(card) == ship.eval_numbers(report)
     assert {k.split("/")[0] for k in ship.card_numbers(card)} == {"train", "test"}
     assert "| machine | a test machine |" in card and "--split both --goals 2" in card
+
+
+def _ablated_member(name: str, own: list[list[float]], shuffled: list[list[float]] | None,
+                    with_episodes: bool = True) -> report.Shipped:
+    """A Shipped with a train split of two classes (own[c] / shuffled[c]: rollout-2 success per
+    goal) and, when given, a shuffled-instructions ablation."""
+    def block(per_class: list[list[float]]) -> tuple[dict, dict]:
+        classes, ids, success = {}, [], []
+        for c, goals in zip(("a-v3", "b-v3"), per_class):
+            classes[c] = {"success": [0.0, float(np.mean(goals))]}
+            ids += [f"{c}/{i}" for i in range(len(goals))]
+            success += [[0.0, g] for g in goals]
+        mean = {"success": [0.0, float(np.mean([v["success"][1] for v in classes.values()]))]}
+        return ({"classes": classes, "mean": mean},
+                {"task_id": ids, "seed": [0] * len(ids), "success": success})
+    splits, episodes = block(own)
+    rep = {"splits": {"train": splits}, "episodes": {"train": episodes}}
+    if shuffled is not None:
+        s, e = block(shuffled)
+        rep["instructions"] = {"shuffled": {"description": "d", "splits": {"train": s},
+                                            **({"episodes": {"train": e}} if with_episodes else {})}}
+    return report.Shipped(name=name, path=Path(name), meta={}, env={}, report=rep, latents=None,
+                          progress=None, has_card=False)
+
+
+def test_instruction_section_pairs_own_and_shuffled_goal_by_goal() -> None:
+    """The report's "Does the instruction matter?": per-seed means with a t-interval, and the
+    paired own - shuffled difference (mean over seeds of the mean over classes); ungated groups
+    and files without the ablation's episodes say so instead of a number."""
+    from cfohlr.report import instructions
+
+    seeds = [_ablated_member("s0", [[1, 1], [0, 0]], [[0, 0], [0, 1]]),
+             _ablated_member("s1", [[1, 0], [1, 1]], [[0, 0], [1, 0]])]
+    g = report.Group("ml10", "cfohlr", seeds, summary={})
+    md = "\n".join(instructions.section([g], "train", "###"))
+    assert "| cfohlr | 2 | own | 62.5 [" in md  # (50 + 75) / 2
+    assert "| cfohlr | 2 | shuffled | 25.0 [" in md
+    # own - shuffled: s0 (1 - 0 + 0 - 0.5) / 2 = 0.25, s1 (0.5 - 0 + 1 - 0.5) / 2 = 0.5
+    assert "| +37.5 [" in md
+    assert "| a-v3 | 75.0 | 0.0 |" in md
+    old = report.Group("ml10", "cfohlr", [_ablated_member("s0", [[1], [0]], [[0], [0]], False)], {})
+    assert "no paired episodes" in "\n".join(instructions.section([old], "train", "###"))
+    plain = report.Group("ml10", "varibad", [_ablated_member("v", [[1], [0]], None)], {})
+    assert instructions.section([plain], "train", "###") == []

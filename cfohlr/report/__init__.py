@@ -5,7 +5,8 @@ config.json, eval.json, card.md, progress.csv, latent_scores.json), groups them 
 (ML1 and smoke per task class) and variant, and writes one markdown file with, per benchmark:
 what was trained (seeds, env steps, time), train / test success per rollout (mean over seeds with
 a 95% t-interval from cfohlr.evaluate.aggregate when there are >= 2 seeds), success per task
-class, latent separation scores, learning curves (an SVG per benchmark beside the report), the
+class, the instruction ablation of gated variants (own against shuffled / constant instructions,
+paired over goals), latent separation scores, learning curves (an SVG per benchmark beside the report), the
 published anchors and an "honest reading" whose every sentence is computed from those numbers.
 Checkpoints under ROOT/experiments/ (research levers, cfohlr.experimental) get their own section,
 grouped and compared among themselves only.
@@ -15,7 +16,8 @@ timestamps or absolute paths; rerunning gives byte-identical markdown and SVG fi
 
 Modules: `collect` (finding and reading shipped checkpoints, grouping them into seeds of a
 variant), `curves` (learning-curve data), `svg` (the hand-written line chart), `formatting`
-(numbers as the report prints them), `reading` (the honest reading's sentences), `markdown`
+(numbers as the report prints them), `instructions` (does the instruction matter),
+`reading` (the honest reading's sentences), `markdown`
 (the report text, and writing it).
 """
 

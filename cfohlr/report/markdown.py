@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cfohlr.evaluate import episode_count
+from cfohlr.report import instructions
 from cfohlr.report.collect import Group, ReportError, group, headline_split, scan
 from cfohlr.report.curves import CURVE_METRIC, group_curve
 from cfohlr.report.formatting import duration, fmt_interval, pct, rel, slug, steps
@@ -137,6 +138,7 @@ def _benchmark_sections(groups: Sequence[Group], out: Path, fig_dir: Path, smoot
         md += _trained(gs, out, sub)
         md += _success(gs, sub)
         md += _per_class(gs, split, sub)
+        md += instructions.section(gs, "train", sub)
         md += _latents(gs, sub)
         md += _curves(bench, gs, smooth, fig, out, sub, figures)
         md += ["", f"{sub} Honest reading", ""]
