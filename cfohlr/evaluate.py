@@ -570,6 +570,22 @@ def instruction_means(report: dict[str, Any], split: str) -> list[tuple[str, dic
             *((m, a["splits"][split]["mean"]) for m, a in ablations.items() if split in a["splits"])]
 
 
+def paired_differences(report: dict[str, Any], split: str, mode: str, rollout: int = 2
+                       ) -> list[np.ndarray] | None:
+    """Own minus `mode` success of rollout `rollout` (1-based) per episode, one array per task
+    class (file order), from the episodes both kept; None when the ablation kept none (files
+    before 2026-12-16) or they are not the own episodes' tasks and seeds."""
+    own = (report.get("episodes") or {}).get(split)
+    other = (((report.get("instructions") or {}).get(mode) or {}).get("episodes") or {}).get(split)
+    if own is None or other is None or (own["task_id"], own["seed"]) != (other["task_id"],
+                                                                          other["seed"]):
+        return None
+    diff = (np.asarray(own["success"], dtype=np.float64)[:, rollout - 1]
+            - np.asarray(other["success"], dtype=np.float64)[:, rollout - 1])
+    classes = [t.split("/")[0] for t in own["task_id"]]
+    return [diff[[i for i, k in enumerate(classes) if k == c]] for c in dict.fromkeys(classes)]
+
+
 def instruction_lines(reports: Sequence[dict[str, Any]]) -> list[str]:
     """One line per (checkpoint, split, instructions) of the reports that ran instruction
     ablations: mean success over classes per rollout, own instructions first."""

@@ -130,7 +130,10 @@ ablated = [(e, e.report["instructions"]) for e in evaluated
 if ablated:
     st.subheader("Does the instruction matter?")
     st.caption("The same episodes with other instructions for the expert gate "
-               "(`cfohlr evaluate --instructions shuffled constant`): mean success over classes.")
+               "(`cfohlr evaluate --instructions shuffled constant`): mean success over classes; "
+               "own - this: the paired difference of rollout-2 success on the same goals, in "
+               "points, with a 95% bootstrap interval over goals (positive: the own instructions "
+               "do better).")
     table(evaluation.instruction_rows(ablated, split_shown),
           stem(None, who, "instructions", split_shown), key="eval-instructions", dataframe=True,
           index=False)

@@ -12,7 +12,7 @@
 set -u
 PRESET=${PRESET:-ml10}
 BUDGET=${BUDGET:-2000000}
-RUNS=${RUNS:-"cfohlr:0 varibad:0 no_c2f:0 no_hlc:0 cfohlr:1 varibad:1"}
+RUNS=${RUNS:-"cfohlr:0 no_hlc:0 cfohlr:1 no_hlc:1 no_c2f:0 varibad:0 varibad:1"}
 LANES=${LANES:-2}
 EXTRA=${EXTRA:-}
 RUNS_DIR=${RUNS_DIR:-runs}

@@ -774,3 +774,28 @@ def test_evaluation_page_shows_instruction_ablations(monkeypatch: pytest.MonkeyP
     assert list(per_class.columns) == ["checkpoint", "task class", "own r2 %", "constant r2 %"]
     assert per_class["task class"].tolist() == ["reach-v3"]
 
+
+
+def test_instruction_table_shows_the_paired_difference_per_checkpoint() -> None:
+    """The Evaluation page's instruction table: own - shuffled on the same goals, rollout 2, in
+    points with a bootstrap interval; an eval.json whose ablation kept no episodes says so."""
+    from types import SimpleNamespace
+
+    from workbench.evaluation import instruction_rows
+
+    def split(values: list[float]) -> dict:
+        classes = {"a-v3": {"success": [0.0, float(np.mean(values))]}}
+        return {"classes": classes, "mean": {"success": [0.0, float(np.mean(values))],
+                                             "success_max": float(np.mean(values))}}
+
+    ids = [f"a-v3/{i}" for i in range(4)]
+    episodes = lambda v: {"task_id": ids, "seed": [0] * 4, "success": [[0, x] for x in v]}  # noqa: E731
+    report = {"splits": {"train": split([1, 1, 1, 0])}, "episodes": {"train": episodes([1, 1, 1, 0])},
+              "instructions": {"shuffled": {"splits": {"train": split([0, 1, 0, 0])},
+                                            "episodes": {"train": episodes([0, 1, 0, 0])}},
+                               "constant": {"splits": {"train": split([1, 1, 1, 0])}}}}
+    e = SimpleNamespace(report=report, path=Path("checkpoints/ml10-cfohlr-s0"))
+    rows = {r["instructions"]: r for r in instruction_rows([(e, report["instructions"])], "train")}
+    assert rows["own"]["own - this, r2 (points)"] == ""
+    assert rows["shuffled"]["own - this, r2 (points)"].startswith("+50.0 [")  # (1+0+1+0) / 4
+    assert rows["constant"]["own - this, r2 (points)"] == "no paired episodes"

@@ -15,6 +15,7 @@ from typing import Any
 import plotly.graph_objects as go
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import stats
 from cfohlr.analysis.figures import palette
 from cfohlr.evaluate import (
     EVAL_FILE,
@@ -24,10 +25,12 @@ from cfohlr.evaluate import (
     group_reports,
     instruction_means,
     is_stale,
+    paired_differences,
     read_eval,
     run_folder,
     store_evaluation,
 )
+from cfohlr.report.formatting import fmt_interval
 from workbench.checkpoints import label
 from workbench.progress import Progress, counting
 
@@ -124,13 +127,19 @@ def comparison_rows(summaries_: Sequence[dict[str, Any]], split: str) -> list[di
 def instruction_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str
                      ) -> list[dict[str, str]]:
     """Rows of the instruction table: per checkpoint and instructions (own, then the ablations of
-    its eval.json's "instructions"), mean success % over classes per rollout and max."""
+    its eval.json's "instructions"), mean success % over classes per rollout and max, and own -
+    this in rollout 2 on the same goals (points, mean over classes, 95% bootstrap over goals)."""
     rows = []
     for e, _ in ablated:
         for mode, mean in instruction_means(e.report, split):
             row = {"checkpoint": label(e.path), "instructions": mode}
             row |= {f"success r{k + 1} %": f"{100 * v:.1f}" for k, v in enumerate(mean["success"])}
             row["success max %"] = f"{100 * mean['success_max']:.1f}"
+            diff = None if mode == "own" else paired_differences(e.report, split, mode)
+            row["own - this, r2 (points)"] = (
+                "" if mode == "own" else "no paired episodes" if diff is None
+                else fmt_interval(stats.nested_bootstrap_interval([diff]), signed=True,
+                                  bounds=(-1.0, 1.0)))
             rows.append(row)
     return rows
 

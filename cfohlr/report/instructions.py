@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from cfohlr import stats
-from cfohlr.evaluate import INSTRUCTION_ABLATIONS
+from cfohlr.evaluate import INSTRUCTION_ABLATIONS, paired_differences
 from cfohlr.report.collect import Group, Shipped
 from cfohlr.report.formatting import fmt_interval, pct
 
@@ -27,26 +27,6 @@ def modes_of(gs: Sequence[Group], split: str) -> list[str]:
     return [mode for mode in INSTRUCTION_ABLATIONS
             if any(split in ((_ablation(m, mode) or {}).get("splits") or {})
                    for g in gs for m in g.members)]
-
-
-def _by_class(episodes: dict[str, Any]) -> dict[str, np.ndarray]:
-    """{class: rollout-ROLLOUT success of its episodes, in file order} of an episodes block."""
-    success = np.asarray(episodes["success"], dtype=np.float64)[:, ROLLOUT - 1]
-    classes = [t.split("/")[0] for t in episodes["task_id"]]
-    return {c: success[[i for i, k in enumerate(classes) if k == c]] for c in dict.fromkeys(classes)}
-
-
-def paired_differences(m: Shipped, split: str, mode: str) -> list[np.ndarray] | None:
-    """Own minus `mode` success per episode, one array per task class; None when the ablation
-    kept no episodes (files before 2026-12-16) or they are not the own episodes' tasks."""
-    own = (m.report.get("episodes") or {}).get(split)
-    other = ((_ablation(m, mode) or {}).get("episodes") or {}).get(split)
-    if own is None or other is None:
-        return None
-    if (own["task_id"], own["seed"]) != (other["task_id"], other["seed"]):
-        return None
-    a, b = _by_class(own), _by_class(other)
-    return [a[c] - b[c] for c in a]
 
 
 def _mean_success(m: Shipped, split: str, mode: str) -> float | None:
@@ -87,7 +67,8 @@ def section(gs: Sequence[Group], split: str, h: str) -> list[str]:
             ci = stats.t_interval([_mean_success(m, split, mode) for m in members])
             diff = "-"
             if mode != "own":
-                runs = [d for m in members if (d := paired_differences(m, split, mode)) is not None]
+                runs = [d for m in members
+                        if (d := paired_differences(m.report, split, mode, ROLLOUT)) is not None]
                 diff = ("no paired episodes (re-run with --instructions)" if not runs else
                         fmt_interval(stats.nested_bootstrap_interval(runs), signed=True,
                                      bounds=(-1.0, 1.0)))
