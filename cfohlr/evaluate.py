@@ -560,14 +560,22 @@ def aggregate(reports: Sequence[dict[str, Any]], confidence: float = 0.95,
             "splits": splits}
 
 
+def instruction_splits(report: dict[str, Any], split: str) -> dict[str, dict[str, Any]]:
+    """{instructions: the split's block ("classes", "mean")} of an eval dict: "own" first, then
+    each ablation of its "instructions" that has the split; {} without the split."""
+    if split not in report["splits"]:
+        return {}
+    ablations = report.get("instructions") or {}
+    return {"own": report["splits"][split],
+            **{m: a["splits"][split] for m, a in ablations.items() if split in a["splits"]}}
+
+
 def instruction_means(report: dict[str, Any], split: str) -> list[tuple[str, dict[str, Any]]]:
     """[(instructions, the split's mean block)] of an eval dict: "own" first, then each ablation
     of its "instructions" that has the split; [] without ablations or the split."""
-    ablations = report.get("instructions") or {}
-    if not ablations or split not in report["splits"]:
+    if not report.get("instructions"):
         return []
-    return [("own", report["splits"][split]["mean"]),
-            *((m, a["splits"][split]["mean"]) for m, a in ablations.items() if split in a["splits"])]
+    return [(m, block["mean"]) for m, block in instruction_splits(report, split).items()]
 
 
 def paired_differences(report: dict[str, Any], split: str, mode: str, rollout: int = 2

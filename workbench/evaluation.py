@@ -24,6 +24,7 @@ from cfohlr.evaluate import (
     evaluate_checkpoint,
     group_reports,
     instruction_means,
+    instruction_splits,
     is_stale,
     paired_differences,
     read_eval,
@@ -150,12 +151,10 @@ def instruction_class_rows(ablated: Sequence[tuple[Any, dict[str, Any]]], split:
     and with each ablation, side by side (a mean over classes can hide a gate that helps one
     class and hurts another)."""
     rows = []
-    for e, ablations in ablated:
+    for e, _ in ablated:
         if split not in e.report["splits"]:
             continue
-        blocks = {"own": e.report["splits"][split]["classes"],
-                  **{m: a["splits"][split]["classes"] for m, a in ablations.items()
-                     if split in a["splits"]}}
+        blocks = {m: b["classes"] for m, b in instruction_splits(e.report, split).items()}
         for c in blocks["own"]:
             row = {"checkpoint": label(e.path), "task class": c}
             row |= {f"{mode} r{rollout} %": f"{100 * b[c]['success'][rollout - 1]:.1f}"

@@ -5,12 +5,11 @@ own - other resampled over seeds and goals."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
 from cfohlr import stats
-from cfohlr.evaluate import INSTRUCTION_ABLATIONS, paired_differences
+from cfohlr.evaluate import INSTRUCTION_ABLATIONS, instruction_splits, paired_differences
 from cfohlr.report.collect import Group, Shipped
 from cfohlr.report.formatting import fmt_interval, pct
 
@@ -18,27 +17,16 @@ ROLLOUT = 2
 """The rollout the section reads (1-based): rollout 2, after one rollout of the task."""
 
 
-def _ablation(m: Shipped, mode: str) -> dict[str, Any] | None:
-    return (m.report.get("instructions") or {}).get(mode)
-
-
 def modes_of(gs: Sequence[Group], split: str) -> list[str]:
     """The ablations that some checkpoint of `gs` ran on `split`, in INSTRUCTION_ABLATIONS order."""
     return [mode for mode in INSTRUCTION_ABLATIONS
-            if any(split in ((_ablation(m, mode) or {}).get("splits") or {})
-                   for g in gs for m in g.members)]
+            if any(mode in instruction_splits(m.report, split) for g in gs for m in g.members)]
 
 
-def _mean_success(m: Shipped, split: str, mode: str) -> float | None:
-    block = (m.report["splits"] if mode == "own"
-             else ((_ablation(m, mode) or {}).get("splits") or {})).get(split)
-    return None if block is None else float(block["mean"]["success"][ROLLOUT - 1])
-
-
-def _class_success(m: Shipped, split: str, mode: str, c: str) -> float | None:
-    block = (m.report["splits"] if mode == "own"
-             else ((_ablation(m, mode) or {}).get("splits") or {})).get(split)
-    entry = None if block is None else block["classes"].get(c)
+def _success(m: Shipped, split: str, mode: str, c: str | None = None) -> float | None:
+    """Rollout-ROLLOUT success of `mode` on `split`: the mean over classes, or class c's."""
+    block = instruction_splits(m.report, split).get(mode)
+    entry = None if block is None else block["mean"] if c is None else block["classes"].get(c)
     return None if entry is None else float(entry["success"][ROLLOUT - 1])
 
 
@@ -47,7 +35,7 @@ def section(gs: Sequence[Group], split: str, h: str) -> list[str]:
     modes = modes_of(gs, split)
     if not modes:
         return []
-    gated = [g for g in gs if any(_mean_success(m, split, mode) is not None
+    gated = [g for g in gs if any(_success(m, split, mode) is not None
                                   for m in g.members for mode in modes)]
     md = ["", f"{h} Does the instruction matter? ({split}, rollout {ROLLOUT}, %)", "",
           "The same goals evaluated again with other instructions for the expert gate "
@@ -61,10 +49,10 @@ def section(gs: Sequence[Group], split: str, h: str) -> list[str]:
           "| --- | ---: | --- | ---: | ---: |"]
     for g in gated:
         for mode in ("own", *modes):
-            members = [m for m in g.members if _mean_success(m, split, mode) is not None]
+            members = [m for m in g.members if _success(m, split, mode) is not None]
             if not members:
                 continue
-            ci = stats.t_interval([_mean_success(m, split, mode) for m in members])
+            ci = stats.t_interval([_success(m, split, mode) for m in members])
             diff = "-"
             if mode != "own":
                 runs = [d for m in members
@@ -82,7 +70,7 @@ def section(gs: Sequence[Group], split: str, h: str) -> list[str]:
     for c in classes:
         cells = []
         for g, mode in columns:
-            vals = [v for m in g.members if (v := _class_success(m, split, mode, c)) is not None]
+            vals = [v for m in g.members if (v := _success(m, split, mode, c)) is not None]
             cells.append(pct(float(np.mean(vals))) if vals else "-")
         md.append(f"| {c} | " + " | ".join(cells) + " |")
     return md
