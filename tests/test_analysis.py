@@ -10,6 +10,7 @@ import numpy as np
 import plotly.graph_objects as go
 import pytest
 import torch
+from needs import missing
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import export, figures, gates, latents, replay
@@ -307,9 +308,10 @@ def test_figure_inputs_are_checked(plain_ckpt):
         read_progress(plain_ckpt / "nope.csv")
 
 
-@pytest.mark.skipif(export.find_browser() is None,
-                    reason="no Chromium for kaleido (install chromium or set BROWSER_PATH)")
 def test_export_writes_non_empty_png_svg_pdf(all_figures, tmp_path):
+    if export.find_browser() is None:
+        missing("Chromium (kaleido's export drives it)",
+                "make chromium (apt-get install chromium), or set BROWSER_PATH")
     figs = {k: all_figures[k] for k in ("curves", "gates")}
     result = export.export_figures(figs, tmp_path)
     assert result.reason is None, result.reason

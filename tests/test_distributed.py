@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from needs import missing
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import cli
@@ -33,7 +34,7 @@ from cfohlr.train import Trainer
 try:
     ray = import_ray()  # before any other import of ray: a local Ray then binds to 127.0.0.1
 except RayMissing:
-    pytest.skip("ray is not installed (pip install -e '.[distributed]')", allow_module_level=True)
+    missing("ray", "make setup (pip install -e '.[dev]'), or pip install -e '.[distributed]'")
 
 H = 10  # short rollouts: 2 * H steps per meta-episode
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -17,7 +19,17 @@ def encoder() -> SentenceEncoder:
 
 
 def test_offline_flags_set_on_import() -> None:
-    assert os.environ["HF_HUB_OFFLINE"] == "1" and os.environ["TRANSFORMERS_OFFLINE"] == "1"
+    """In a fresh interpreter whose environment lacks both flags (the Makefile exports them, so
+    this process proves nothing), importing cfohlr.language sets them before huggingface_hub reads
+    them: the hub's own constant says offline."""
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")}
+    code = ("import os, cfohlr.language\n"
+            "from huggingface_hub import constants\n"
+            "print(os.environ.get('HF_HUB_OFFLINE'), os.environ.get('TRANSFORMERS_OFFLINE'),"
+            " constants.HF_HUB_OFFLINE)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    assert out == ["1", "1", "True"], out
 
 
 def test_embeddings_normalised(encoder: SentenceEncoder) -> None:
