@@ -9,6 +9,7 @@ L2-normalised; D = hidden size (384 for MiniLM). Nothing is ever downloaded.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -19,7 +20,7 @@ os.environ["TRANSFORMERS_OFFLINE"] = "1"
 
 import json
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -115,6 +116,26 @@ def _max_length(path: str, tokenizer, model) -> int:
     return min(limits) if limits else 512
 
 
+@contextlib.contextmanager
+def _no_loading_bar() -> Iterator[None]:
+    """transformers' progress bars off while the sentence model loads, as they were after.
+
+    Always, not only under --quiet: the bar ("Loading weights", 103 tensors read from the local
+    disk in well under a second) says nothing, and it lands in the stderr of every command that
+    embeds instructions (train, evaluate, latents, ship) and of the workbench, beside the
+    trainer's own bar. Scoped to the load, so a caller's own transformers bars are untouched.
+    """
+    from transformers.utils import logging as hf_logging
+
+    was_enabled = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            hf_logging.enable_progress_bar()
+
+
 class SentenceEncoder:
     """Frozen sentence encoder with a per-text embedding cache.
 
@@ -127,8 +148,9 @@ class SentenceEncoder:
         from transformers import AutoModel, AutoTokenizer  # lazy: importing takes seconds
 
         try:
-            self._tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
-            self._model = AutoModel.from_pretrained(path, local_files_only=True)
+            with _no_loading_bar():
+                self._tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
+                self._model = AutoModel.from_pretrained(path, local_files_only=True)
         except OSError as err:  # e.g. a cached config without weights
             raise ModelNotAvailableError(
                 f"sentence model {name_or_path!r} could not be loaded from {path}: {err}."

@@ -3,6 +3,8 @@
 Each command's argument parsing lives in its own module here (cfohlr.cli.train, ...; the module
 is named after the command, `-` as `_`), with a `main(argv) -> exit status`; this package only
 dispatches, importing a command's module when it runs, so `cfohlr --help` loads nothing heavy.
+`config_args` (no command) parses the Config fields of train and sweep with tyro and turns a
+value tyro cannot parse into the same one-line error, exit 2, as every other bad value.
 The library modules (cfohlr.evaluate, cfohlr.ship, cfohlr.report, cfohlr.analysis) parse no
 arguments.
 """

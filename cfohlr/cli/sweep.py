@@ -56,16 +56,18 @@ def main(argv: list[str]) -> int:
     if clash:
         return fail(f"{', '.join(clash)} after `--`: the sweep sets it per trial (use --variants, "
                     "--seeds, --budget, --preset, --out)", 2)
-    import tyro
-
-    from cfohlr.config import Config, ConfigError, config_problems, preset
+    from cfohlr.cli.config_args import ArgumentsError, parse_config
+    from cfohlr.config import ConfigError, config_problems, preset
     from cfohlr.sweep import SweepError, default_cpus, environment_note, plan, run_sweep
     from cfohlr.tasks.instructions import ALL_CLASSES
 
     # Every trial's config is checked here, before Ray or any trainer starts.
     for variant in args.variants:
-        cfg = tyro.cli(Config, default=dataclasses.replace(preset(args.preset), variant=variant),
-                       args=extra, prog="cfohlr sweep ... --")
+        try:
+            cfg = parse_config(dataclasses.replace(preset(args.preset), variant=variant), extra,
+                               prog="cfohlr sweep ... --")
+        except ArgumentsError as e:
+            return fail(str(e), 2)
         problems = config_problems(cfg, ALL_CLASSES)
         if problems:
             for line in problems:

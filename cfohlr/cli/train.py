@@ -36,9 +36,8 @@ def main(argv: list[str]) -> int:
     if known.out is not None and (pid := ckpt_io.lock_holder(Path(known.out) / "checkpoint")):
         return fail(ckpt_io.in_use_message(known.out, pid), 1)
 
-    import tyro
-
-    from cfohlr.config import Config, ConfigError, config_problems, from_dict, preset
+    from cfohlr.cli.config_args import ArgumentsError, parse_config
+    from cfohlr.config import ConfigError, config_problems, from_dict, preset
     from cfohlr.distributed import RolloutWorkerError  # a failed rollout actor: one line
     from cfohlr.tasks.instructions import ALL_CLASSES
     from cfohlr.train import CHECKPOINT_DIR, RunFolderError, Trainer, TrainError, check_run_folder
@@ -46,7 +45,7 @@ def main(argv: list[str]) -> int:
     if known.help:
         parser.print_help()
         print("\nConfig fields:")
-        tyro.cli(Config, default=preset(known.preset), args=["--help"], prog="cfohlr train")
+        parse_config(preset(known.preset), ["--help"], prog="cfohlr train")  # exits 0 (SystemExit)
         return 0
     default = preset(known.preset)
     if known.resume:
@@ -65,7 +64,10 @@ def main(argv: list[str]) -> int:
             default = from_dict(ckpt_io.upgrade_config(json.loads(saved.read_text())))
         except (ckpt_io.CheckpointError, TypeError, ValueError) as e:
             return fail(f"{saved} is not a readable config ({e}); the checkpoint is corrupt", 1)
-    cfg = tyro.cli(Config, default=default, args=rest, prog="cfohlr train")
+    try:
+        cfg = parse_config(default, rest, prog="cfohlr train")
+    except ArgumentsError as e:  # a value tyro cannot parse: one line, like every bad value
+        return fail(str(e), 2)
     # Every bad value is named before any env or model is built.
     problems = config_problems(cfg, ALL_CLASSES)
     if problems:

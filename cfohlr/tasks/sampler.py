@@ -11,8 +11,10 @@ post-reset observation in StepResult.obs and the pre-reset one in StepResult.nex
 of the meta-episode nothing is reset: call set_tasks (optional) and reset() to start the next.
 
 Workers start with 'forkserver' by default: a clean server process (no torch, no threads of the
-parent) forks them. Like 'spawn', it imports the parent's __main__ module in each worker, so a
-script that creates a Sampler must guard its entry point with `if __name__ == "__main__":`.
+parent) forks them. multiprocessing would also re-run the parent's __main__ script in each
+worker ('forkserver' and 'spawn' do), which fails for a script or `python -m` module without an
+`if __name__ == "__main__":` guard and costs the imports of a guarded one; the workers run only
+this module's code, so they are started without it (_main_left_out) and no guard is needed.
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ import os
 import pickle
 import signal
 import sys
+import threading
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing import connection as mp_connection
 from typing import TYPE_CHECKING, Self
@@ -201,11 +204,60 @@ class _Buffers:
         self.success = view("success")
 
 
+_STARTING = threading.local()
+"""`.active` is True while this thread starts sampler workers (see _main_left_out)."""
+
+
+def _preparation_data_without_main(original: Callable[[str], dict]) -> Callable[[str], dict]:
+    """multiprocessing.spawn.get_preparation_data, less the parent's __main__ while this thread
+    starts sampler workers; unchanged for every other process anyone starts."""
+
+    def get_preparation_data(name: str) -> dict:
+        data = original(name)
+        if getattr(_STARTING, "active", False):
+            # These keys make the child re-run the parent's main script (or `-m` module) as
+            # __mp_main__ before it unpickles its target. Without a guard that re-run calls the
+            # library again and dies in multiprocessing's bootstrap check (an empty-looking
+            # RuntimeError, then "worker died"); with one it still costs the script's imports.
+            data.pop("init_main_from_path", None)
+            data.pop("init_main_from_name", None)
+        return data
+
+    get_preparation_data.__wrapped__ = original
+    get_preparation_data.__doc__ = original.__doc__
+    get_preparation_data.cfohlr_main_left_out = True  # installed once, however many samplers
+    return get_preparation_data
+
+
+@contextlib.contextmanager
+def _main_left_out() -> Iterator[None]:
+    """While active (this thread only), processes started through 'forkserver' or 'spawn' do not
+    import the parent's __main__.
+
+    Safe because a worker needs nothing from it: its target is _worker_main of this module and its
+    arguments are shared arrays, a pipe and numbers. multiprocessing has no option for this, so
+    its module-level get_preparation_data (looked up at each start by popen_forkserver and
+    popen_spawn_posix) is wrapped once; the wrapper is a pass-through outside this block, and a
+    thread-local flag (not a swap of sys.modules["__main__"], which Streamlit reassigns from its
+    own threads) keeps other threads' process starts as they were.
+    """
+    from multiprocessing import spawn
+
+    if not getattr(spawn.get_preparation_data, "cfohlr_main_left_out", False):
+        spawn.get_preparation_data = _preparation_data_without_main(spawn.get_preparation_data)
+    previous = getattr(_STARTING, "active", False)
+    _STARTING.active = True
+    try:
+        yield
+    finally:
+        _STARTING.active = previous
+
+
 def _limit_threads() -> None:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
-    # A worker never needs torch; but a 'fork' child inherits it, and a 'forkserver' child may
-    # import it through the parent's __main__: its threads would then compete with the others.
+    # A worker never needs torch; but a 'fork' child inherits it (a 'forkserver' one does not:
+    # the parent's __main__ is left out), and its threads would then compete with the others.
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
@@ -366,19 +418,22 @@ class Sampler:
         raw = {k: ctx.RawArray("f", self.n_envs * w) for k, w in _WIDTHS.items()}
         self._buf = _Buffers(raw, self.n_envs)
         try:
-            for w, (lo, hi) in enumerate(self._bounds):
-                parent_end, child_end = ctx.Pipe(duplex=True)
-                proc = ctx.Process(
-                    target=_worker_main,
-                    args=(child_end, parent_end if start_method == "fork" else None, raw,
-                          self.n_envs, lo, hi, self.seed * 1000 + w, self.goal_observable),
-                    name=f"cfohlr-sampler-{w}",
-                    daemon=True,
-                )
-                proc.start()
-                child_end.close()  # so that the parent sees EOF once the worker is gone
-                self._procs.append(proc)
-                self._conns.append(parent_end)
+            # No worker re-runs the caller's script: a notebook, a plain script or `python -m`
+            # module without an `if __name__ == "__main__":` guard can create a Sampler.
+            with _main_left_out():
+                for w, (lo, hi) in enumerate(self._bounds):
+                    parent_end, child_end = ctx.Pipe(duplex=True)
+                    proc = ctx.Process(
+                        target=_worker_main,
+                        args=(child_end, parent_end if start_method == "fork" else None, raw,
+                              self.n_envs, lo, hi, self.seed * 1000 + w, self.goal_observable),
+                        name=f"cfohlr-sampler-{w}",
+                        daemon=True,
+                    )
+                    proc.start()
+                    child_end.close()  # so that the parent sees EOF once the worker is gone
+                    self._procs.append(proc)
+                    self._conns.append(parent_end)
         except BaseException:
             self._kill_workers()
             raise
