@@ -21,7 +21,7 @@ chromium:
 	@command -v chromium >/dev/null 2>&1 || { \
 		echo "installing Debian chromium (figure export, browser test)"; \
 		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) \
-		|| echo "warning: could not install chromium; figure export falls back to HTML, the browser test skips"; }
+		|| echo "warning: could not install chromium; figure export falls back to HTML, the browser test skips (fails under CI=true)"; }
 
 # torch==2.13.0 first: it is the CPU wheel on disk; letting pip resolve torch itself pulls a
 # multi-GB CUDA build.
@@ -34,13 +34,16 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # lint-imports first: the import contracts of pyproject.toml ([tool.importlinter]).
+# pytest-xdist runs one test file per core (--dist loadfile keeps a file's module fixtures,
+# such as the browser test's server, in one process).
+XDIST    := -n auto --dist loadfile
 test: setup
 	$(VENV)/bin/lint-imports
-	$(VPY) -m pytest -q $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -rs --durations=15 $(XDIST) $(PYTEST_ARGS)
 
 test-all: setup
 	$(VENV)/bin/lint-imports
-	$(VPY) -m pytest -q -m '' $(PYTEST_ARGS)
+	$(VPY) -m pytest -q -rs --durations=15 $(XDIST) -m '' $(PYTEST_ARGS)
 
 workbench: setup
 	$(VENV)/bin/streamlit run workbench/app.py --server.address $(HOST) --server.port $(PORT) \

@@ -24,7 +24,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -433,8 +433,9 @@ class Trainer:
         return row
 
     # ---------------------------------------------------------------- loop, logging, saving
-    def run(self) -> Path:
-        """Train to train.total_env_steps (or until SIGINT / SIGTERM: then stop_signal holds it),
+    def run(self, until: Callable[[Trainer], bool] | None = None) -> Path:
+        """Train to train.total_env_steps (or until SIGINT / SIGTERM: then stop_signal holds it, or
+        until `until(self)` is true, asked after each iteration: a caller's own stopping rule),
         saving every train.checkpoint_every iterations and at the end; returns the checkpoint
         folder. Raises TrainingDiverged, without saving, when a loss or weight is not finite."""
         cfg = self.cfg
@@ -442,7 +443,7 @@ class Trainer:
         prev_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             with deterministic_algorithms(self.device):
-                self._loop(total)
+                self._loop(total, until)
         finally:
             if self.vae_thread is not None:
                 self.vae_thread.shutdown(wait=True)
@@ -456,8 +457,8 @@ class Trainer:
             print(f"stopped by signal after {self.state.env_steps} env steps; resume with --resume")
         return self.out / CHECKPOINT_DIR
 
-    def _loop(self, total: int) -> None:
-        """Iterations to `total` env steps or a stop signal: check, log, save."""
+    def _loop(self, total: int, until: Callable[[Trainer], bool] | None) -> None:
+        """Iterations to `total` env steps, a stop signal or `until`: check, log, save."""
         cfg = self.cfg
         self._open_tensorboard()
         bar = None
@@ -474,6 +475,8 @@ class Trainer:
                     # agent's after it), so a resumed run goes on as this one does.
                     self._record(self.finish_vae(), bar)
                     self.save()
+                if until is not None and until(self):
+                    break
             self._record(self.finish_vae(), bar)
             self.save()
         finally:

@@ -151,6 +151,7 @@ def test_sigterm_to_a_ray_backend_trainer_saves_and_stops_ray(tmp_path: Path) ->
     assert leftover.stdout == ""
 
 
+@pytest.mark.slow  # a second Ray node costs half a minute; the one-node tests cover the collector
 def test_two_node_cluster_collects_from_actors_on_both_nodes(tmp_path: Path) -> None:
     from ray.cluster_utils import Cluster
 

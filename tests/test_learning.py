@@ -18,6 +18,9 @@ from cfohlr.tasks import Benchmark, StepResult, TaskSpec
 from cfohlr.train import Trainer
 
 GOALS = (-0.8, 0.8)
+SOLVED = 0.9
+"""Mean-action success of the best rollout that counts as solved (a memoryless policy: 0.5)."""
+CHECK_EVERY = 5
 
 
 class GoalBandit:
@@ -80,8 +83,11 @@ def test_task_inference_solves_the_goal_bandit(tmp_path, variant):
     )
     trainer = Trainer(cfg, tmp_path / variant, quiet=True, benchmark=bandit_benchmark(n_envs),
                       sampler=GoalBandit(n_envs, H, 2))
-    trainer.run()
+    # Stop once solved (asked every CHECK_EVERY iterations; seed 1 solves it at about 60 of the
+    # 150 allowed), so that the test costs what learning takes, not the worst case.
+    trainer.run(until=lambda t: t.state.iteration % CHECK_EVERY == 0
+                and mean_action_success(t, n_envs).max() >= SOLVED)
     success = mean_action_success(trainer, n_envs)
     # Memoryless bound: one mean action serves one of the two goals, i.e. 0.5 in every rollout.
     # With a working belief the policy switches after the first rewards of rollout 1.
-    assert success.max() >= 0.9, success
+    assert success.max() >= SOLVED, (success, trainer.state.iteration)

@@ -25,13 +25,13 @@ def _steps(run: Path) -> int:
 
 
 def test_budget_script_trains_and_resumes(tmp_path):
-    first = _run(tmp_path, 640)  # smoke: 320 env steps per iteration
+    first = _run(tmp_path, 320)  # smoke: 320 env steps per iteration, so one iteration each
     assert first.count(" start ") == 2 and first.count("exited with 0") == 2, first
     runs = [tmp_path / "smoke-varibad-s0", tmp_path / "smoke-cfohlr-s1"]
-    assert [_steps(r) for r in runs] == [640, 640]
-    again = _run(tmp_path, 960)
+    assert [_steps(r) for r in runs] == [320, 320]
+    again = _run(tmp_path, 640)
     assert again.count(" resume ") == 2 and " start " not in again, again
-    assert [_steps(r) for r in runs] == [960, 960]
+    assert [_steps(r) for r in runs] == [640, 640]
     # each run's own config (variant, seed) is kept
     cfg = json.loads((runs[1] / "checkpoint" / "config.json").read_text())
     assert (cfg["variant"], cfg["seed"]) == ("cfohlr", 1)
