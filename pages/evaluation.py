@@ -134,6 +134,9 @@ if ablated:
                "own - this: the paired difference of rollout-2 success on the same goals, in "
                "points, with a 95% bootstrap interval over goals (positive: the own instructions "
                "do better).")
+    for gap in evaluation.ablation_gaps(ablated, split_shown):
+        st.info(f"{gap}: only its own instructions are listed here. Pick that split under "
+                "*Split shown* to compare.", icon=":material/info:")
     table(evaluation.instruction_rows(ablated, split_shown),
           stem(None, who, "instructions", split_shown), key="eval-instructions", dataframe=True,
           index=False)

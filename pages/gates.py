@@ -16,6 +16,10 @@ except gates.GateUnavailableError as e:
     st.info(f"{e}. Pick a cfohlr or no_hlc checkpoint in the sidebar to see gates.")
     st.stop()
 
+held_out = cached.held_out_classes(folder, gate_table.labels)
+if held_out:
+    st.caption(f"Rows marked *held out* are the test split's classes ({len(held_out)} of "
+               f"{len(gate_table.labels)}): training never saw their tasks or instructions.")
 chart(cached.gate_heatmap(folder), stem(folder, "gates", "heatmap"), key="gates-heatmap")
 gate_fig = cached.diagnostics(folder, "gate")
 with st.expander("Gates over training"):
@@ -27,22 +31,37 @@ with st.expander("Gates over training"):
 
 st.header("Edit an instruction")
 c1, c2 = st.columns([1, 2])
-session.keep_valid("task", gate_table.labels)
-category = c1.selectbox("Task class", gate_table.labels, key="task", bind="query-params")
+# The class and the edited instruction live in the URL (?task=...&instruction=...), read at the
+# session's first draw and written back at every run: a reload or a shared link keeps the edit.
+TASK_KEY = session.options_key("gates-task", gate_table.labels)
+url_task = st.query_params.get("task")  # before this run writes its own
+session.from_url(TASK_KEY, "task")
+session.keep_valid(TASK_KEY, gate_table.labels)
+category = c1.selectbox("Task class", gate_table.labels, key=TASK_KEY)
+session.to_url("task", category)
 original = gate_table.texts[gate_table.labels.index(category)]
-edited = c2.text_input("Instruction (press Enter to update)", value=original,
-                       key=f"gates-edit-{category}")
+EDIT_KEY = f"gates-edit-{category}"
+if EDIT_KEY not in st.session_state:
+    # The URL's edit belongs to the URL's class: another class picked starts from its own.
+    st.session_state[EDIT_KEY] = (st.query_params.get("instruction", original)
+                                  if url_task == category else original)
+edited = c2.text_input("Instruction (press Enter to update)", key=EDIT_KEY)
+session.to_url("instruction", None if edited == original else edited)
 try:
-    diff = cached.gate_difference(folder, original, edited)
+    diff = cached.gate_difference(folder, original, edited,
+                                  ("the original", "the edited instruction"))
 except gates.InstructionError as e:
-    st.warning(str(e))
-    st.stop()
-c1.metric("Total variation from the original", f"{diff.total_variation:.3f}",
-          help="0.5 * sum |alpha_edit - alpha_original|: 0 = same gate, 1 = disjoint experts")
-for note in diff.notes:
-    st.caption(note)
-chart(cached.gate_difference_figure(folder, original, edited), stem(folder, "gates", "edit", category),
-      key="gates-edit")
+    # Said here; the rest of the page (two texts, the counterfactual) stays.
+    diff = None
+    st.warning(f"{e}: type an instruction to see its gate.")
+if diff is not None:
+    c1.metric("Total variation from the original", f"{diff.total_variation:.3f}",
+              help="0.5 * sum |alpha_edit - alpha_original|: 0 = same gate, 1 = disjoint "
+                   "experts")
+    for note in diff.notes:
+        st.caption(note)
+    chart(cached.gate_difference_figure(folder, original, edited),
+          stem(folder, "gates", "edit", category), key="gates-edit")
 
 st.header("Compare two texts")
 a_col, b_col = st.columns(2)
@@ -65,7 +84,8 @@ goals = c2.number_input("Goals of the class", 1, 50, 1, key="gates-cf-goals")
 # Keyed by the checkpoint (and its save) and the class: a result never shows beside another
 # checkpoint's or class's gates.
 CF_KEY = f"gates-cf-{folder}-{checkpoints.stamp(folder)}-{category}"
-if c3.button("Run counterfactual", type="primary"):
+if c3.button("Run counterfactual", type="primary", disabled=diff is None,
+             help=None if diff is not None else "type an instruction above first"):
     try:
         with session.progress_box(f"Running {category} with the edited instruction") as progress:
             st.session_state[CF_KEY] = cached.counterfactual(
@@ -81,7 +101,7 @@ if cf is not None:
           key="gates-cf-chart")
 # The same goal under both instructions, played side by side in one 3-D scene.
 if st.button("Replay side by side in 3-D", icon=":material/play_circle:",
-             disabled=" ".join(edited.split()) == " ".join(original.split()),
+             disabled=diff is None or " ".join(edited.split()) == " ".join(original.split()),
              help="Opens the Replay page on the first goal of the split, recorded under its own "
                   "and under the edited instruction, both in one scene"):
     links.open_replay(links.ReplayLink(split, category, 0, instruction=edited,

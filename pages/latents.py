@@ -27,17 +27,44 @@ with st.expander("What the belief held during training"):
                    "read-out error (m, one-class benchmarks) and the KL of each latent dimension.")
         chart(belief_fig, stem(folder, "latents", "belief", "diagnostics"), key="latents-belief")
 
+# Every choice lives in the URL (?split=&goals=&sampled=1&seed=&embedding=&points=&task=),
+# left out at its default, and is read back at the session's first draw: a reload or a shared
+# link shows the same view, without a click when its latents are on disk.
 REQUEST_KEY = f"latents-request-{folder}"
+DEFAULT = cached.LatentRequest()
+for key, param, cast in (("latents-split", "split", str), ("latents-goals", "goals", int),
+                         ("latents-seed", "seed", int)):
+    session.from_url(key, param, cast)
+if "latents-det" not in st.session_state and "sampled" in st.query_params:
+    st.session_state["latents-det"] = st.query_params["sampled"] != "1"
+session.keep_valid("latents-split", ["train", "test"])
+session.keep_in_range("latents-goals", 1, 50)
+session.keep_in_range("latents-seed", 0, 10_000)
+for key, value in (("latents-split", DEFAULT.split), ("latents-goals", DEFAULT.goals),
+                   ("latents-det", DEFAULT.deterministic), ("latents-seed", DEFAULT.seed)):
+    st.session_state.setdefault(key, value)
 with st.form("latent-request"):
     c1, c2, c3, c4 = st.columns(4)
-    split = c1.radio("Tasks", ["train", "test"], horizontal=True)
-    goals = c2.number_input("Instances per class", 1, 50, 3)
-    deterministic = c3.toggle("Mean action", True, help="Off: actions sampled from the policy")
-    seed = c4.number_input("Seed", 0, 10_000, 0)
+    split = c1.radio("Tasks", ["train", "test"], horizontal=True, key="latents-split")
+    goals = c2.number_input("Instances per class", 1, 50, key="latents-goals")
+    deterministic = c3.toggle("Mean action", key="latents-det",
+                              help="Off: actions sampled from the policy")
+    seed = c4.number_input("Seed", 0, 10_000, key="latents-seed")
     if st.form_submit_button("Collect and show", type="primary"):
         st.session_state[REQUEST_KEY] = cached.LatentRequest(split, int(goals), deterministic,
                                                              int(seed))
 request = st.session_state.get(REQUEST_KEY)
+if request is None:
+    # The form's values (from the URL, else the defaults): shown at once if collected before.
+    asked = cached.LatentRequest(split, int(goals), deterministic, int(seed))
+    if cached.latents_cached(folder, asked):
+        request = st.session_state[REQUEST_KEY] = asked
+if request is not None:
+    for param, value, default in (("split", request.split, DEFAULT.split),
+                                  ("goals", str(request.goals), str(DEFAULT.goals)),
+                                  ("sampled", "1" if not request.deterministic else "0", "0"),
+                                  ("seed", str(request.seed), str(DEFAULT.seed))):
+        session.to_url(param, None if value == default else value)
 if request is None:
     st.info("Choose the tasks and press **Collect and show**: one meta-episode per task is run "
             "(cached beside the checkpoint, so this is slow only the first time).")
@@ -51,12 +78,29 @@ except TaskSelectionError as e:
     st.stop()
 
 c1, c2, c3 = st.columns(3)
-method = c1.segmented_control("Embedding", ["tsne", "pca"], default="tsne",
-                              format_func=str.upper) or "tsne"
-points = c2.slider("Points per episode", 1, min(200, latent.n_steps), min(20, latent.n_steps))
+methods = ["tsne", "pca"]
+session.from_url("latents-method", "embedding")
+session.keep_valid("latents-method", methods)
+st.session_state.setdefault("latents-method", methods[0])
+method = c1.segmented_control("Embedding", methods, key="latents-method",
+                              format_func=str.upper) or methods[0]
+session.to_url("embedding", None if method == methods[0] else method)
+max_points = min(200, latent.n_steps)
+default_points = min(20, latent.n_steps)
+session.from_url("latents-points", "points", int)
+session.keep_in_range("latents-points", 1, max_points)
+st.session_state.setdefault("latents-points", default_points)
+points = c2.slider("Points per episode", 1, max_points, key="latents-points")
+session.to_url("points", None if points == default_points else str(points))
+# The category of the local view: one of this latent set's classes (the split's). A class of
+# another split (kept from before the Tasks changed, or from the URL) is dropped, so the
+# selector, the heading, the plot and its export all name the class drawn.
 categories = list(dict.fromkeys(latent.categories))
-session.keep_valid("task", categories)
-category = c3.selectbox("Category of the local view", categories, key="task", bind="query-params")
+TASK_KEY = session.options_key("latents-task", categories)
+session.from_url(TASK_KEY, "task")
+session.keep_valid(TASK_KEY, categories)
+category = c3.selectbox("Category of the local view", categories, key=TASK_KEY)
+session.to_url("task", category)
 stride = cached.stride_for(latent, points)
 
 scores = cached.separation(latent, stride)

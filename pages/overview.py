@@ -2,9 +2,8 @@
 
 import streamlit as st
 
-from workbench import cached, checkpoints, session
+from workbench import cached, checkpoints, navigation, session
 from workbench.exports import chart, stem, table
-from workbench.navigation import PAGES, page
 
 st.title("CFOHLR workbench")
 st.markdown(
@@ -15,9 +14,9 @@ st.markdown(
     "instruction. A hypernetwork turns z_t into the weights of the fine policy head that maps the "
     "experts' mixture to actions, so a new task is solved zero-shot from the latent and the text."
 )
-cols = st.columns(len(PAGES) - 1)
-for col, name in zip(cols, [n for n in PAGES if n != "overview"]):
-    col.page_link(page(name))
+others = [n for n in navigation.PAGES if n != navigation.DEFAULT]
+for col, name in zip(st.columns(len(others)), others):
+    navigation.link(name, container=col, key=f"overview-link-{name}")
 
 folder = session.selected()
 if folder is None:
@@ -31,13 +30,29 @@ with left:
     found = checkpoints.find_checkpoints()
     siblings = cached.same_variant(folder, found)
     c1, c2 = st.columns([3, 2])
-    smooth = c1.slider("Smoothing (moving average, iterations)", 1, 50, 1, key="curves-smooth")
+    # Smoothed by default (noisy per-iteration success hides the trend), over a window that
+    # depends on the run's length; both choices live in the URL (?smooth=&x=), left out at
+    # their defaults.
+    n_rows = cached.progress_rows(folder)
+    default_smooth = cached.default_smoothing(n_rows)
+    session.from_url("curves-smooth", "smooth", int)
+    session.keep_in_range("curves-smooth", 1, cached.MAX_SMOOTHING)
+    st.session_state.setdefault("curves-smooth", default_smooth)
+    smooth = c1.slider("Smoothing (moving average, iterations)", 1, cached.MAX_SMOOTHING,
+                       key="curves-smooth",
+                       help=f"Default: {default_smooth} of this run's {n_rows} iterations")
+    session.to_url("smooth", None if smooth == default_smooth else str(smooth))
+    axes = ["env_steps", "wall_time_s"]
+    session.from_url("curves-x", "x")
+    session.keep_valid("curves-x", axes)
+    st.session_state.setdefault("curves-x", axes[0])
     x_axis = c2.segmented_control(
-        "x axis", ["env_steps", "wall_time_s"], default="env_steps", key="curves-x",
+        "x axis", axes, key="curves-x",
         format_func=lambda v: {"env_steps": "env steps", "wall_time_s": "wall time"}[v],
-        disabled=not cached.has_wall_time(folder)) or "env_steps"
+        disabled=not cached.has_wall_time(folder)) or axes[0]
+    session.to_url("x", None if x_axis == axes[0] else x_axis)
     if not cached.has_wall_time(folder):
-        x_axis = "env_steps"
+        x_axis = axes[0]
     others = st.multiselect(
         "Overlay", [p for p in found if p != folder], key=f"curves-overlay-{folder}",
         default=siblings, format_func=lambda p: checkpoints.entry(p).title,
@@ -54,8 +69,9 @@ with right:
     if card.evaluation is None:
         st.info("Not evaluated yet: run one on the Evaluation page, or "
                 f"`cfohlr evaluate {folder}`.")
-        st.page_link(page("evaluation"), label="Evaluate it")
+        navigation.link("evaluation", "Evaluate it", key="overview-evaluate-it")
     else:
+        st.markdown(checkpoints.outcome(card.evaluation))
         rows = {split: {f"success r{k + 1}": f"{100 * v:.1f}%"
                         for k, v in enumerate(score["success"])}
                 | {"success max": f"{100 * score['success_max']:.1f}%"}

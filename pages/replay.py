@@ -33,7 +33,8 @@ PAIR = "replay-pair"  # the toggle: the edited instruction's episode beside the 
 # A link (a latent point, a counterfactual) sets the widgets before they are drawn.
 link = links.take()
 if link is not None:
-    st.session_state.update({"split": link.split, "task": link.category,
+    # The task class is set in _choose, where its selector's key (one per split) is known.
+    st.session_state.update({"split": link.split,
                              "instance": link.instance, "replay-det": link.deterministic,
                              PAIR: link.side_by_side, PENDING: link.frame, AUTO: True})
     for key in [k for k in st.session_state if str(k).startswith("replay-horizon-")]:
@@ -62,15 +63,27 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
     classes = cached.task_classes(folder)
     st.caption(f"Checkpoint **{checkpoints.label(folder)}** (change it in the sidebar)")
     c1, c2, c3 = st.columns([1, 3, 1])
+    # Split, task and instance are read from the URL at the session's first draw and written
+    # back at every run, defaults included: the URL always names the task shown (a default left
+    # out depended on the split, so a reload could open another class than the one shown).
+    session.from_url("split", "split")
+    session.from_url("instance", "instance", int)
     splits = [s for s in ("test", "train") if classes[s]]
     session.keep_valid("split", splits)
-    split = c1.radio("Split", splits, key="split", horizontal=True, bind="query-params")
+    split = c1.radio("Split", splits, key="split", horizontal=True)
     names = list(classes[split])
-    session.keep_valid("task", names)
-    category = c2.selectbox("Task class", names, key="task", bind="query-params")
+    task_key = session.options_key("replay-task", names)
+    if link is not None:
+        st.session_state[task_key] = link.category
+    session.from_url(task_key, "task")
+    session.keep_valid(task_key, names)
+    category = c2.selectbox("Task class", names, key=task_key)
     n_inst, own = classes[split][category]
     session.keep_in_range("instance", 0, n_inst - 1)
-    instance = c3.number_input("Instance", 0, n_inst - 1, key="instance", bind="query-params")
+    instance = c3.number_input("Instance", 0, n_inst - 1, key="instance")
+    for param, value in (("split", split), ("task", category),
+                         ("instance", str(int(instance)))):
+        session.to_url(param, value)
     c1, c2, c3 = st.columns([4, 1, 1])
     text = c1.text_input("Instruction", value=own, key=f"replay-instr-{category}",
                          disabled=not ck.cfg.use_language,

@@ -77,7 +77,8 @@ def live() -> None:
     done = int(float(row["env_steps"])) if row else 0
     c2.metric("Env steps", f"{done:,} / {job.total_env_steps:,}")
     c3.metric("Success r1 / max", "-" if row is None else
-              f"{float(row['success_r1']):.2f} / {float(row['success_max']):.2f}")
+              f"{100 * float(row['success_r1']):.0f}% / {100 * float(row['success_max']):.0f}%",
+              help="Of the training batch's meta-episodes at the last iteration")
     c4.metric("Steps / s", "-" if row is None else f"{float(row['steps_per_s']):.0f}")
     eta = job.eta_s() if job.running else None
     c5.metric("ETA", "-" if eta is None else training.fmt_duration(eta),
@@ -94,10 +95,14 @@ def live() -> None:
         chart(fig, stem(job.out, "learning_curves"), key="training-curves")
     with st.expander("Log"):
         st.code(job.log_tail() or "(empty)", language=None)
-    # A run that just ended: rerun the whole app once so the picker lists its checkpoint.
+    # A run that just ended: rerun the whole app once so the picker lists its checkpoint, and
+    # select it there (the run a user just watched finish is the one to look at next).
     seen = st.session_state.setdefault("training-finished", set())
     if not job.running and job.name not in seen:
         seen.add(job.name)
+        saved = job.out / "checkpoint"
+        if (saved / "meta.json").exists():
+            st.session_state[session.PENDING_PICK] = str(saved.resolve())
         st.rerun(scope="app")
 
 

@@ -2,8 +2,10 @@
 by playwright with Debian's chromium (headless). Every page opens; three picks in the sidebar
 each stick; an edited instruction changes the gate chart; the replay's viser canvas connects and
 the page survives changing split, steps and checkpoint after a recording is shown; a replay link
-reopens its frame; an evaluation from the page leaves eval.json byte-identical. Throughout, the
-page may ask nothing of a host beyond the loopback and the console may show no error.
+reopens its frame; an evaluation from the page leaves eval.json byte-identical; a reload keeps
+every setting the URL names (Overview's axis and smoothing, the edited instruction, the latent
+view, the replay's task). Throughout, the page may ask nothing of a host beyond the loopback, get
+no 4xx or 5xx answer, and the console may show no error.
 Screenshots: one per page in docs/img/ when CFOHLR_DOC_SCREENSHOTS=1 (docs/workbench.md and the
 README show them; else in tests/artifacts/docs-img/), the others in tests/artifacts/."""
 
@@ -23,6 +25,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from needs import missing
 
 CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,17 +45,17 @@ PAGES = {"overview": "CFOHLR workbench", "latents": "Latent space", "gates": "Ex
          "replay": "Replay", "evaluation": "Evaluation", "training": "Training"}
 NAV = {"overview": "Overview", "latents": "Latent space", "gates": "Expert gates",
        "replay": "Replay", "evaluation": "Evaluation", "training": "Training"}
-CHECKPOINTS = ("smoke-a-s0", "smoke-b-s0", "smoke-c-s1")
+CHECKPOINTS = {"smoke-a-s0": "reach-v3", "smoke-b-s0": "push-v3", "smoke-c-s1": "reach-v3"}
+"""Name -> task class: smoke-b-s0's differs, so changing checkpoint changes the classes a page
+offers (as changing the split does on ML10), and a selector must follow."""
 LOOPBACK = {"127.0.0.1", "localhost", "[::1]", "::1"}
-# Opened at /PAGE, Streamlit's frontend first looks for its server under that path (an app
-# served below a base URL), gets 404 and falls back to /: its own probe, logged as a console
-# error by the browser. Nothing else is allowed.
-_BASE_PATH_PROBE = re.compile(r"^http://127\.0\.0\.1:\d+/[a-z]+/_stcore/(health|host-config)$")
 
 if not CHROMIUM.exists():
-    pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium): no browser to drive",
-                allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (python) not installed")
+    missing(f"{CHROMIUM} (the browser these tests drive)", "make chromium (apt-get install chromium)")
+try:
+    from playwright import sync_api
+except ImportError:
+    missing("playwright (python)", "make setup (pip install -e '.[dev]')")
 
 
 def _free_port() -> int:
@@ -61,12 +64,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _make_checkpoint(path: Path, seed: int = 0) -> None:
+def _make_checkpoint(path: Path, seed: int = 0, task_class: str = "reach-v3") -> None:
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.config import preset
     from cfohlr.models.factory import build_modules
 
-    cfg = dataclasses.replace(preset("smoke"), variant="cfohlr", seed=seed)
+    base = preset("smoke")
+    cfg = dataclasses.replace(base, variant="cfohlr", seed=seed,
+                              env=dataclasses.replace(base.env, ml1_class=task_class))
     torch.manual_seed(seed)
     sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 384, "n_components": 1}
     agent, obs_rms, scaler = build_modules(cfg, **sizes)
@@ -74,15 +79,15 @@ def _make_checkpoint(path: Path, seed: int = 0) -> None:
                              "iteration": 2, "env_steps": 640, "wall_time_s": 3.0},
                  agent, obs_rms, scaler)
     (path / "progress.csv").write_text(
-        "iteration,env_steps,success_r1,success_r2,success_max,return_r1,return_r2\n"
-        "1,320,0.0,0.25,0.25,60.0,65.0\n2,640,0.25,0.5,0.5,70.0,75.0\n")
+        "iteration,env_steps,wall_time_s,success_r1,success_r2,success_max,return_r1,return_r2\n"
+        "1,320,1.5,0.0,0.25,0.25,60.0,65.0\n2,640,3.0,0.25,0.5,0.5,70.0,75.0\n")
 
 
 @pytest.fixture(scope="module")
 def roots(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("browser")
-    for i, name in enumerate(CHECKPOINTS):
-        _make_checkpoint(base / "checkpoints" / name, seed=i)
+    for i, (name, task_class) in enumerate(CHECKPOINTS.items()):
+        _make_checkpoint(base / "checkpoints" / name, seed=i, task_class=task_class)
     return base
 
 
@@ -124,9 +129,11 @@ def server(roots: Path) -> Iterator[str]:
 
 @dataclasses.dataclass
 class Watch:
-    """What the browser asked of other hosts and what its console reported as errors."""
+    """What the browser asked of other hosts, which requests failed (4xx, 5xx) and what its
+    console reported as errors."""
 
     outside: list[str] = dataclasses.field(default_factory=list)
+    failed: list[str] = dataclasses.field(default_factory=list)
     errors: list[str] = dataclasses.field(default_factory=list)
 
     def on_request(self, request) -> None:
@@ -134,20 +141,24 @@ class Watch:
         if url.scheme in ("http", "https", "ws", "wss") and url.hostname not in LOOPBACK:
             self.outside.append(request.url)
 
+    def on_response(self, response) -> None:
+        if response.status >= 400:
+            self.failed.append(f"{response.status} {response.url}")
+
     def on_console(self, message) -> None:
         if message.type != "error":
             return
         where = (message.location or {}).get("url", "")
-        if "Failed to load resource" in message.text and _BASE_PATH_PROBE.match(where):
-            return
         self.errors.append(f"{message.text} ({where})")
 
     def check(self) -> None:
         """Fail on anything seen since the last check."""
-        outside, errors = self.outside[:], self.errors[:]
+        outside, failed, errors = self.outside[:], self.failed[:], self.errors[:]
         self.outside.clear()
+        self.failed.clear()
         self.errors.clear()
         assert not outside, f"requests beyond the loopback: {outside}"
+        assert not failed, f"failed requests: {failed}"
         assert not errors, f"console errors: {errors}"
 
 
@@ -160,6 +171,7 @@ def browser_page(server: str) -> Iterator[tuple[sync_api.Page, Watch]]:
         tab = browser.new_page(viewport={"width": 1440, "height": 1000})
         tab.set_default_timeout(120_000)
         tab.on("request", watch.on_request)
+        tab.on("response", watch.on_response)
         tab.on("websocket", lambda ws: watch.on_request(ws))
         tab.on("console", watch.on_console)
         yield tab, watch
@@ -185,16 +197,33 @@ def _settled(page: sync_api.Page) -> None:
     _charts_drawn(page)
 
 
-def _open(page: sync_api.Page, server: str, name: str, query: str = "") -> None:
-    page.goto(f"{server}/{'' if name == 'overview' else name}{query}")
+def _open(page: sync_api.Page, server: str, name: str) -> None:
+    """Load the app anew at page NAME (a new session). Every page is at the root path, named
+    by ?page= (workbench.navigation)."""
+    page.goto(f"{server}/" + ("" if name == "overview" else f"?page={name}"))
     page.get_by_role("heading", name=PAGES[name]).first.wait_for()
     _settled(page)
 
 
 def _go(page: sync_api.Page, name: str) -> None:
     """Switch page as a user does: the sidebar's navigation (the session and URL state stay)."""
-    page.locator("[data-testid='stSidebarNav']").get_by_role("link", name=NAV[name]).click()
+    page.locator("[data-testid='stSidebar']").get_by_role("button", name=NAV[name]).click()
     page.get_by_role("heading", name=PAGES[name]).first.wait_for()
+    page.wait_for_function("n => (new URL(location.href).searchParams.get('page') || "
+                           "'overview') === n", arg=name)
+    _settled(page)
+
+
+def _query(page: sync_api.Page) -> dict[str, str]:
+    """The URL's query parameters (the last value of each)."""
+    return {k: v[-1] for k, v in urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query
+                                                       ).items()}
+
+
+def _reload(page: sync_api.Page, heading: str) -> None:
+    """F5: a new session from the same URL."""
+    page.reload()
+    page.get_by_role("heading", name=heading).first.wait_for()
     _settled(page)
 
 
@@ -278,10 +307,40 @@ def test_three_successive_picks_each_stick(page: sync_api.Page, server: str, roo
         assert f"checkpoint=checkpoints%2F{name}" in page.url \
             or f"checkpoint=checkpoints/{name}" in page.url
     _no_exception(page)
+    # The curves' x axis and smoothing are in the URL, and a reload keeps them.
+    _segment(page, "x axis", "wall time").click()
+    page.wait_for_function("() => new URL(location.href).searchParams.get('x') == 'wall_time_s'")
+    smoothing = page.locator("[data-testid='stSlider']").filter(has_text="Smoothing")
+    smoothing.locator("input[type=range]").focus()
+    page.keyboard.press("ArrowRight")
+    page.wait_for_function("() => new URL(location.href).searchParams.get('smooth')")
+    _settled(page)
+    smooth = _query(page)["smooth"]
+    _reload(page, PAGES["overview"])
+    assert _query(page)["x"] == "wall_time_s" and _query(page)["smooth"] == smooth
+    assert _segment(page, "x axis", "wall time").get_attribute("aria-checked") == "true"
+    assert smoothing.locator("input[type=range]").input_value() == smooth
+    # The legend sits under the chart (one row per few entries), not in a column beside it.
+    assert page.evaluate("() => document.querySelector('.js-plotly-plot')"
+                         ".layout.legend.orientation") == "h"
+    _no_exception(page)
+
+
+def _segment(page: sync_api.Page, label: str, option: str) -> sync_api.Locator:
+    """One option of a segmented control (a radio; aria-checked says whether it is on)."""
+    return page.get_by_role("radiogroup", name=label).get_by_role("radio", name=option)
+
+
+def _selected(page: sync_api.Page, label: str) -> str:
+    """The value a selectbox of the main area shows."""
+    box = page.locator("[data-testid='stMain'] [data-testid='stSelectbox']").filter(
+        has_text=label).first
+    return box.locator("input").input_value()
 
 
 def test_latent_views_draw(page: sync_api.Page, server: str) -> None:
     _open(page, server, "latents")
+    _pick(page, "smoke-a-s0")
     page.get_by_role("button", name="Collect and show").click()
     try:
         page.get_by_text("Silhouette by category").wait_for(timeout=150_000)
@@ -294,6 +353,24 @@ def test_latent_views_draw(page: sync_api.Page, server: str) -> None:
     _shot(page, "latents_views")
     page.get_by_role("heading", name="Holistic view: all categories").scroll_into_view_if_needed()
     _doc_shot(page, "latents")
+    # The view's choices are in the URL; a reload shows the same view from the disk cache,
+    # without a click.
+    _segment(page, "Embedding", "PCA").click()
+    page.wait_for_function("() => new URL(location.href).searchParams.get('embedding') == 'pca'")
+    _settled(page)
+    _reload(page, PAGES["latents"])
+    page.get_by_text("Silhouette by category").wait_for(timeout=30_000)
+    assert _segment(page, "Embedding", "PCA").get_attribute("aria-checked") == "true"
+    # Other classes (another checkpoint here; the test split on ML10): the selector, the
+    # heading and the URL name the class drawn, not the one shown before.
+    assert _selected(page, "Category of the local view") == "reach-v3"
+    _pick(page, "smoke-b-s0")
+    page.get_by_role("button", name="Collect and show").click()
+    page.get_by_role("heading", name="Local view: push-v3 by instance").wait_for(timeout=150_000)
+    _settled(page)
+    assert _selected(page, "Category of the local view") == "push-v3"
+    assert _query(page)["task"] == "push-v3"
+    _no_exception(page)
 
 
 def test_a_latent_point_opens_the_replay_at_its_task_and_frame(page: sync_api.Page,
@@ -335,10 +412,11 @@ def test_a_latent_point_opens_the_replay_at_its_task_and_frame(page: sync_api.Pa
     _no_exception(page)
     category, _, instance = found["task"].rpartition("/")
     frame = frame_of_transition(found["t"], 40)
-    query = urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query)
-    assert urllib.parse.urlsplit(page.url).path.endswith("/replay")
-    assert query.get("task", ["reach-v3"]) == [category]
-    assert query.get("instance", ["0"]) == [instance]
+    query = _query(page)
+    assert urllib.parse.urlsplit(page.url).path == "/" and query["page"] == "replay"
+    # The URL names the task shown, defaults included.
+    assert query["task"] == category == _selected(page, "Task class")
+    assert query["instance"] == instance
     page.wait_for_function(f"() => new URL(location.href).searchParams.get('frame') == '{frame}'")
     assert _frame_shown(page) == frame
     _shot(page, "latents_point_to_replay")
@@ -367,6 +445,28 @@ def test_typing_an_instruction_changes_the_gate_chart(page: sync_api.Page, serve
     _shot(page, "gates_edited")
     page.get_by_role("heading", name="Edit an instruction").scroll_into_view_if_needed()
     _doc_shot(page, "gates")
+    # The edit is in the URL: a reload keeps it, and its total variation.
+    edited = "pick up the red puck and place it on the shelf"
+    assert _query(page)["instruction"] == edited
+    tv = _total_variation(page)
+    _reload(page, PAGES["gates"])
+    assert page.get_by_label("Instruction (press Enter to update)").input_value() == edited
+    assert _total_variation(page) == tv
+    # A long text: the note names the text it is about, not an internal index.
+    box = page.get_by_label("Instruction (press Enter to update)")
+    box.fill("push the puck " * 400)
+    box.press("Enter")
+    note = page.get_by_text("the edited instruction: instruction truncated").first
+    note.wait_for()
+    assert "text 1" not in page.locator("[data-testid='stMain']").inner_text()
+    # An empty instruction is refused in words, and the rest of the page stays.
+    box.fill("")
+    box.press("Enter")
+    page.get_by_text("type an instruction to see its gate").first.wait_for()
+    _settled(page)
+    for heading in ("Compare two texts", "Counterfactual episode"):
+        assert page.get_by_role("heading", name=heading).is_visible()
+    _no_exception(page)
 
 
 def test_a_counterfactual_replays_side_by_side(page: sync_api.Page, server: str) -> None:
@@ -463,10 +563,15 @@ def test_replay_records_plays_and_survives_every_change(
     steps.fill("20")
     steps.press("Enter")
     _replay_renders(page, watch)
+    assert _query(page)["split"] == other
+    assert _query(page)["task"] == _selected(page, "Task class")
     _pick(page, "smoke-b-s0")
     _replay_renders(page, watch)
     caption = page.get_by_text("(change it in the sidebar)").first.inner_text()
     assert "smoke-b-s0" in caption  # the page follows the sidebar
+    # Another checkpoint's class: the selector and the URL name it (the link test below
+    # reloads such a URL).
+    assert _selected(page, "Task class") == "push-v3" == _query(page)["task"]
 
 
 def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -> None:
@@ -484,6 +589,10 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     page.wait_for_timeout(1500)
     frame = int(urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query)["frame"][0])
     assert _frame_shown(page) == frame
+    # The URL names the task shown even at its default (a URL without it reopened another
+    # class than the one shown once the split changed).
+    shown = {k: _query(page)[k] for k in ("split", "task", "instance")}
+    assert shown["task"] == _selected(page, "Task class")
     link = page.url
     page.goto(link)  # a reload, or the link opened elsewhere: a new session
     page.get_by_role("heading", name="Replay").first.wait_for()
@@ -491,6 +600,8 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     _settled(page)
     assert _frame_shown(page) == frame
     assert Path(_shown_checkpoint(page)).name == "smoke-a-s0"
+    assert _selected(page, "Task class") == shown["task"]
+    assert {k: _query(page)[k] for k in shown} == shown
 
 
 def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, server: str) -> None:
@@ -504,26 +615,14 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
     _no_exception(page)
     _shot(page, "training_finished")
     _doc_shot(page, "training")
-    # The finished run is in the picker now. While the sidebar reruns with the new option list,
-    # a stale picker (without the run) can still be in the page, or be the one that opens: open
-    # it, filter by typing as a user would (the dropdown renders only its first few options),
-    # and look again after a rerun if the run is not listed yet.
-    picker = page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']")
-    option = page.get_by_role("option", name="smoke · runs/browser-smoke")
-    deadline = time.monotonic() + 120
-    while True:
-        sync_api.expect(picker).to_have_count(1, timeout=30_000)
-        picker.click()
-        page.keyboard.type("browser-smoke")
-        try:
-            option.wait_for(timeout=5_000)
-            break
-        except sync_api.TimeoutError:
-            page.keyboard.press("Escape")
-            if time.monotonic() > deadline:
-                raise
-            page.wait_for_timeout(2_000)
-    page.keyboard.press("Escape")
+    # Success reads as a percentage, as on every other page.
+    success = page.locator("[data-testid='stMetric']").filter(has_text="Success r1 / max")
+    assert re.fullmatch(r"\d+% / \d+%", success.locator(
+        "[data-testid='stMetricValue']").inner_text().strip())
+    # The finished run is in the picker now, and selected there.
+    sync_api.expect(_picker(page).locator("input")).to_have_value(
+        "smoke · runs/browser-smoke", timeout=60_000)
+    assert Path(_shown_checkpoint(page)).parent.name == "browser-smoke"
 
 
 def _evaluate(page: sync_api.Page, goals: int) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from needs import missing
 from streamlit.testing.v1 import AppTest
 
 from cfohlr import checkpoint as ckpt_io
@@ -90,7 +91,9 @@ def app(page: str = "overview") -> AppTest:
     at = AppTest.from_file(APP, default_timeout=180)
     at.run()
     if page != "overview":
-        at.switch_page(f"../pages/{page}.py").run()
+        # Pages are named by the query (workbench.navigation), all served at the root path.
+        at.query_params["page"] = page
+        at.run()
     return at
 
 
@@ -111,6 +114,11 @@ def values(array: dict | list) -> np.ndarray:
 
 def metric(at: AppTest, label: str) -> str:
     return next(m.value for m in at.metric if m.label == label)
+
+
+def selectbox(at: AppTest, label: str):
+    """The selectbox of this label (its key names its option set: session.options_key)."""
+    return next(s for s in at.selectbox if s.label == label)
 
 
 def button(at: AppTest, label: str):
@@ -177,8 +185,42 @@ def test_editing_the_instruction_changes_the_gate_weights(with_checkpoint: Path)
     assert np.allclose(values(after[0]["y"]), values(before[0]["y"]))  # the original stays
     assert not np.allclose(values(after[1]["y"]), values(before[1]["y"]))
     assert np.isclose(values(after[1]["y"]).sum(), 1.0, atol=1e-4)
+    # The edit is in the URL: a new session from it (a reload, a shared link) shows it again.
+    edited = "pick up the red puck and place it on the shelf"
+    assert at.query_params["instruction"] == edited
+    again = AppTest.from_file(APP, default_timeout=180)
+    again.query_params.update(at.query_params)
+    again.run()
+    no_exception(again)
+    assert again.text_input[0].value == edited
+    assert metric(again, "Total variation from the original") \
+        == metric(at, "Total variation from the original")
+    # Another class's edit is not carried to this one: a URL naming another class opens this
+    # class's own instruction.
+    other = AppTest.from_file(APP, default_timeout=180)
+    other.query_params.update({**at.query_params, "task": "no-such-class-v3"})
+    other.run()
+    assert other.text_input[0].value != edited
+    assert metric(other, "Total variation from the original") == "0.000"
+    # An empty instruction is refused in words; the rest of the page stays.
     at.text_input[0].input("   ").run()
+    no_exception(at)
     assert any("empty" in w.value for w in at.warning)
+    assert {"Compare two texts", "Counterfactual episode"} <= {h.value for h in at.header}
+    assert button(at, "Run counterfactual").disabled
+
+
+def test_gate_notes_name_the_text_and_the_heatmap_marks_held_out_classes() -> None:
+    """A note about a long edited text says which text ("the edited instruction"), never an
+    internal index; held-out classes are marked in the heatmap's rows."""
+    from cfohlr.analysis import figures
+    from cfohlr.analysis.gates import GateTable
+
+    table = GateTable(["reach-v3", "door-open-v3"], ["reach", "open"],
+                      np.array([[0.5, 0.5], [0.9, 0.1]], dtype=np.float32))
+    rows = list(figures.gate_heatmap_figure(table, {"door-open-v3"}).data[0].y)
+    assert rows[0].startswith("reach-v3 · train") and rows[1].startswith("door-open-v3 · held out")
+    assert not any("·" in r for r in figures.gate_heatmap_figure(table).data[0].y)
 
 
 def test_counterfactual_episode_compares_success_and_return(with_checkpoint: Path) -> None:
@@ -218,6 +260,14 @@ def test_latent_page_collects_views_and_scores(with_checkpoint: Path) -> None:
     assert (with_checkpoint / "cache").is_dir()  # collected latents cached beside the checkpoint
     at.segmented_control[0].set_value("pca").run()
     no_exception(at)
+    assert at.query_params["embedding"] == "pca" and at.query_params["goals"] == "2"
+    # A reload (a new session from the URL): the same view at once, from the disk cache.
+    again = AppTest.from_file(APP, default_timeout=180)
+    again.query_params.update(at.query_params)
+    again.run()
+    no_exception(again)
+    assert metric(again, "Points") == metric(at, "Points")
+    assert again.segmented_control[0].value == "pca"
 
 
 def scene_of(at: AppTest):
@@ -323,11 +373,18 @@ def test_evaluation_page_runs_and_tabulates(with_checkpoint: Path) -> None:
     at = app("evaluation")
     assert any("not evaluated yet" in w.value for w in at.warning)
     at.number_input[0].set_value(2)
-    at.button[0].click().run()  # the form's submit button
+    button(at, "Evaluate 1 checkpoint(s)").click().run()  # the form's submit button
     no_exception(at)
     assert (with_checkpoint / "eval.json").exists()
     assert any(m.value.startswith("Evaluated") for m in at.success)
     assert "test success %" in " ".join(m.value for m in at.sidebar.markdown)  # card refreshed
+    # The Overview states what the new numbers say.
+    at.query_params["page"] = "overview"
+    at.run()
+    assert any(m.value.startswith("On held-out (test) tasks, rollout 1 succeeds in")
+               for m in at.markdown)
+    at.query_params["page"] = "evaluation"
+    at.run()
     rows = at.dataframe[0].value
     assert "task" in rows.columns and any("max" in c for c in rows.columns)
     assert any(d["layout"]["barmode"] == "group" for d in charts(at))
@@ -453,7 +510,7 @@ def test_html_export_always_works_and_static_ones_need_chromium() -> None:
     html = exports.figure_bytes(fig, "html")
     assert b"<html" in html[:200] and b"plotly" in html
     if export.find_browser() is None:
-        pytest.skip("no Chromium for kaleido")
+        missing("Chromium (kaleido's PNG export drives it)", "make chromium (apt-get install chromium)")
     assert exports.figure_bytes(fig, "png")[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -650,6 +707,16 @@ def test_exports_are_named_after_the_checkpoint_and_the_view(with_checkpoint: Pa
     assert "\\begin{tabular}" in tex and "50\\%" in tex and "return\\_r2" in tex
 
 
+def test_figure_export_buttons_say_what_a_click_does(with_checkpoint: Path) -> None:
+    """A static export takes seconds (kaleido starts a Chromium): its button says so before
+    the click; HTML is made at once."""
+    at = app()
+    buttons = {b.label: b for b in at.get("download_button")}
+    assert "HTML" in buttons and "made at once" in buttons["HTML"].help
+    if "PNG" in buttons:  # only with a Chromium
+        assert "a few seconds" in buttons["PNG"].help and "spins" in buttons["PNG"].help
+
+
 def test_tables_have_csv_and_latex_buttons(with_checkpoint: Path) -> None:
     at = app("gates")
     at.text_input[0].input("open the door").run()
@@ -666,16 +733,19 @@ def test_a_replay_link_reopens_task_instance_and_frame(with_checkpoint: Path) ->
     split = "train" if at.radio(key="split").value == "test" else "test"  # not the default
     at.radio(key="split").set_value(split).run()
     at.number_input(key="instance").set_value(1).run()
+    # The URL names the task shown, also at its default.
+    assert at.query_params["task"] == "reach-v3" and at.query_params["split"] == split
     if any(b.label == "Record" for b in at.button):
         button(at, "Record").click().run()
     # A new session from a shared link: /replay?checkpoint=...&split=...&task=...&instance=1
     link = AppTest.from_file(APP, default_timeout=180)
-    link.query_params.update({"checkpoint": "checkpoints/smoke-cfohlr-s0", "split": split,
-                              "task": "reach-v3", "instance": "1", "frame": "50"})
-    link.switch_page("../pages/replay.py").run()
+    link.query_params.update({"page": "replay", "checkpoint": "checkpoints/smoke-cfohlr-s0",
+                              "split": split, "task": "reach-v3", "instance": "1",
+                              "frame": "50"})
+    link.run()
     no_exception(link)
     assert link.radio(key="split").value == split
-    assert link.selectbox(key="task").value == "reach-v3"
+    assert selectbox(link, "Task class").value == "reach-v3"
     assert link.number_input(key="instance").value == 1
     assert scene_of(link).frame == 50 and frame_slider(link).value == 50
 
@@ -688,12 +758,12 @@ def test_an_evaluation_from_the_page_never_replaces_eval_json(tmp_path: Path,
     monkeypatch.setenv(checkpoints.ROOTS_ENV, str(shipped))
     at = app("evaluation")
     at.number_input[0].set_value(2)
-    at.button[0].click().run()  # none yet: this run becomes eval.json too
+    button(at, "Evaluate 1 checkpoint(s)").click().run()  # none yet: it becomes eval.json too
     no_exception(at)
     own = (folder / "eval.json").read_bytes()
     assert len(list((folder / "evals").glob("*.json"))) == 1
     at.number_input[0].set_value(1)
-    at.button[0].click().run()
+    button(at, "Evaluate 1 checkpoint(s)").click().run()
     no_exception(at)
     assert (folder / "eval.json").read_bytes() == own  # byte-identical
     runs = sorted((folder / "evals").glob("*.json"))
@@ -727,6 +797,45 @@ def test_curves_overlay_the_other_seeds_smooth_and_share_the_hover(
     assert len(values(curves["data"][0]["y"])) == 2
     at.slider(key="curves-smooth").set_value(2).run()
     assert len(values(charts(at)[0]["data"][0]["y"])) == 1  # a 2-iteration moving average
+    assert curves["layout"]["legend"]["orientation"] == "h"  # under the chart, not beside it
+    # The smoothing is in the URL (a reload keeps it); at its default it is left out.
+    assert at.query_params["smooth"] == "2"
+    again = AppTest.from_file(APP, default_timeout=180)
+    again.query_params.update(at.query_params)
+    again.run()
+    assert again.slider(key="curves-smooth").value == 2
+
+
+def test_overview_says_what_the_numbers_say() -> None:
+    """The sentence beside the scores is computed from them: held-out tasks first, whether the
+    last rollout beats the first, at the precision shown."""
+    words = checkpoints.outcome({"train": {"success": [0.30, 0.42]},
+                                 "test": {"success": [0.05, 0.02]}})
+    assert words.startswith("On held-out (test) tasks, rollout 1 succeeds in 5.0%")
+    assert "rollout 2 does 3.0 points worse than rollout 1: no adaptation" in words
+    assert "On training tasks" in words and "rollout 2 beats rollout 1 by 12.0 points" in words
+    assert "no better" in checkpoints.outcome({"test": {"success": [0.5, 0.5001]}})
+    assert checkpoints.outcome(None) is None
+
+
+def test_evaluations_differing_in_seeds_read_apart_and_ablation_gaps_are_said() -> None:
+    from types import SimpleNamespace
+
+    from workbench.evaluation import ablation_gaps
+
+    def report(seeds: list[int]) -> dict:
+        return {"settings": {"splits": ["test"], "goals": 1, "seeds": seeds, "policy": "mean"},
+                "splits": {}}
+
+    assert checkpoints.describe_evaluation(report([0])) \
+        != checkpoints.describe_evaluation(report([1]))
+    assert checkpoints.describe_evaluation(report([0, 1])).endswith("seeds 0, 1")
+    e = SimpleNamespace(path=Path("checkpoints/ml10-cfohlr-s0"))
+    ablations = {"shuffled": {"splits": {"train": {}}}, "constant": {"splits": {"train": {}}}}
+    gaps = ablation_gaps([(e, ablations)], "test")
+    assert gaps == ["checkpoints/ml10-cfohlr-s0: the shuffled, constant instructions ran on "
+                    "the train split only, not on test"]
+    assert ablation_gaps([(e, ablations)], "train") == []
 
 
 def test_latent_and_gate_pages_show_the_diagnostics_of_training(monkeypatch: pytest.MonkeyPatch,

@@ -9,7 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_workbench import app, button, charts, make_checkpoint, no_exception, scene_of
+from test_workbench import (
+    app,
+    button,
+    charts,
+    make_checkpoint,
+    no_exception,
+    scene_of,
+    selectbox,
+)
 
 from cfohlr.analysis import replay
 from workbench import checkpoints, exports, links
@@ -61,7 +69,7 @@ def test_a_latent_point_links_to_its_task_and_frame(folder: Path) -> None:
     at.run()
     no_exception(at)
     assert at.radio(key="split").value == "train"
-    assert at.selectbox(key="task").value == link.category
+    assert selectbox(at, "Task class").value == link.category
     assert at.number_input(key="instance").value == link.instance
     scene = scene_of(at)
     assert scene.frame == link.frame == replay.frame_of_transition(t, 40)

@@ -48,9 +48,28 @@ def _curves(files: tuple[tuple[str, str, float], ...], smooth: int, x: str) -> g
             if (cols := _progress(path, mtime)) is not None and x in cols}
     if not runs:
         return None
-    fig = figures.learning_curves_figure(runs, smooth=smooth, x=x)
-    # One hover box for every line at the pointer's x, as TensorBoard and W&B show it.
-    fig.update_layout(hovermode="x unified")
+    fig = _success_in_percent(figures.learning_curves_figure(runs, smooth=smooth, x=x))
+    # One hover box for every line at the pointer's x, as TensorBoard and W&B show it; the
+    # legend (one entry per run and column) in rows under the chart, not a column beside it
+    # that took half its width.
+    fig.update_layout(hovermode="x unified",
+                      legend={"orientation": "h", "yanchor": "top", "y": -0.06, "x": 0,
+                              "font": {"size": 11}})
+    return fig
+
+
+def _success_in_percent(fig: go.Figure) -> go.Figure:
+    """Success curves (fractions in progress.csv) in percent, as every other number of success
+    in the workbench reads; their panels' axes 0..100."""
+    axes = set()
+    for trace in fig.data:
+        if ": success" in str(trace.name):
+            trace.y = 100 * np.asarray(trace.y, dtype=float)
+            axes.add(f"yaxis{str(trace.yaxis)[1:]}")
+    for axis in axes:
+        # The core's fraction range, with its margin, in percent.
+        low, high = fig.layout[axis].range or (0.0, 1.0)
+        fig.layout[axis].update(range=[100 * low, 100 * high], ticksuffix="%")
     return fig
 
 
@@ -78,6 +97,25 @@ def diagnostics(folder: Path, kind: str) -> go.Figure | None:
     (figures.diagnostics_figure); None without progress rows or without those columns."""
     file = progress_file(folder)
     return None if file is None else _diagnostics(str(file), file.stat().st_mtime, kind)
+
+
+MAX_SMOOTHING = 50
+"""The widest moving-average window the Overview offers (iterations)."""
+SMOOTHING_WINDOWS = 20
+"""The default window spans 1/20 of a run: about twenty independent points along the curve,
+enough to see the trend, few enough to see it through the noise of one iteration's batch."""
+
+
+def default_smoothing(n_rows: int) -> int:
+    """The Overview's default moving-average window for a run of n_rows iterations."""
+    return min(MAX_SMOOTHING, max(1, round(n_rows / SMOOTHING_WINDOWS)))
+
+
+def progress_rows(folder: Path) -> int:
+    """How many iterations the folder's progress.csv has (0 without one)."""
+    file = progress_file(folder)
+    cols = None if file is None else _progress(str(file), file.stat().st_mtime)
+    return 0 if not cols else len(next(iter(cols.values())))
 
 
 def has_wall_time(folder: Path) -> bool:
@@ -132,6 +170,14 @@ def latent_set(folder: Path, request: LatentRequest, progress: Progress | None =
     counted = counting(ck, n * ck.cfg.env.meta_episode_len, progress)
     return latents.collect_latents(counted, split=request.split, goals=request.goals,
                                    deterministic=request.deterministic, seed=request.seed)
+
+
+def latents_cached(folder: Path, request: LatentRequest) -> bool:
+    """Whether the request's latents are on disk already (showing them runs nothing)."""
+    file = latents.latents_cache_file(session.load(folder), split=request.split,
+                                      goals=request.goals, deterministic=request.deterministic,
+                                      seed=request.seed)
+    return file.exists()
 
 
 def stride_for(latent: latents.LatentSet, points_per_episode: int) -> int:
@@ -212,33 +258,43 @@ def benchmark_gates(folder: Path) -> gates.GateTable:
 
 
 @st.cache_data(max_entries=256, show_spinner=False)
-def _difference(path: str, stamp: float, text_a: str, text_b: str) -> gates.GateDiff:
+def _difference(path: str, stamp: float, text_a: str, text_b: str,
+                names: tuple[str, str]) -> gates.GateDiff:
     ck = _gate_checkpoint(Path(path))
     return gates.gate_difference(ck, text_a, text_b,
-                                 gates.load_encoder(ck.cfg.model.sentence_encoder))
+                                 gates.load_encoder(ck.cfg.model.sentence_encoder), names)
 
 
-def gate_difference(folder: Path, text_a: str, text_b: str) -> gates.GateDiff:
-    """Gate weights of two texts (e.g. an instruction and its edit). Raises
-    gates.InstructionError for an empty text."""
-    return _difference(str(folder), checkpoints.stamp(folder), text_a, text_b)
+def gate_difference(folder: Path, text_a: str, text_b: str,
+                    names: tuple[str, str] = ("text A", "text B")) -> gates.GateDiff:
+    """Gate weights of two texts (e.g. an instruction and its edit); `names` say which text a
+    note is about. Raises gates.InstructionError for an empty text."""
+    return _difference(str(folder), checkpoints.stamp(folder), text_a, text_b, names)
 
 
 # Figures are built once and shared, not copied (st.cache_resource): building one costs 15-20 ms,
 # a third of an edit's rerun. Nothing downstream changes them (with_cursor copies).
 @st.cache_resource(max_entries=16, show_spinner=False)
 def _heatmap(path: str, stamp: float) -> go.Figure:
-    return figures.gate_heatmap_figure(_benchmark_gates(path, stamp))
+    table = _benchmark_gates(path, stamp)
+    return figures.gate_heatmap_figure(table, held_out_classes(Path(path), table.labels))
+
+
+def held_out_classes(folder: Path, labels: list[str]) -> set[str]:
+    """The classes among `labels` that training never saw: in the test split, not in train."""
+    classes = task_classes(folder)
+    return {c for c in labels if c in classes["test"] and c not in classes["train"]}
 
 
 def gate_heatmap(folder: Path) -> go.Figure:
-    """Heatmap of the benchmark's gate table (see benchmark_gates)."""
+    """Heatmap of the benchmark's gate table (see benchmark_gates), held-out classes marked."""
     return _heatmap(str(folder), checkpoints.stamp(folder))
 
 
 @st.cache_resource(max_entries=256, show_spinner=False)
 def _difference_figure(path: str, stamp: float, text_a: str, text_b: str) -> go.Figure:
-    return figures.gate_difference_figure(_difference(path, stamp, text_a, text_b))
+    return figures.gate_difference_figure(_difference(path, stamp, text_a, text_b,
+                                                      ("text A", "text B")))
 
 
 def gate_difference_figure(folder: Path, text_a: str, text_b: str) -> go.Figure:

@@ -18,7 +18,17 @@ from pathlib import Path
 from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.evaluate import describe_evaluation
+from cfohlr.evaluate import describe_evaluation as _describe
+
+
+def describe_evaluation(report: dict[str, Any]) -> str:
+    """cfohlr.evaluate.describe_evaluation with the evaluation seeds named: two runs that
+    differ only in their seeds ("x 1 seed" each) read apart ("seed 0", "seed 1")."""
+    seeds = report.get("settings", {}).get("seeds") or []
+    named = (f"; seed{'' if len(seeds) == 1 else 's'} {', '.join(map(str, seeds))}"
+             if seeds else "")
+    return _describe(report) + named
+
 
 ROOTS_ENV = "CFOHLR_CHECKPOINT_ROOTS"
 RUNS_ENV = "CFOHLR_RUNS_DIR"
@@ -239,6 +249,34 @@ class Card:
         if self.evaluated_on:
             out.append(("evaluated", f"eval.json: {self.evaluated_on}"))
         return out
+
+
+SPLIT_NAMES = {"test": "held-out (test) tasks", "train": "training tasks"}
+
+
+def outcome(evaluation: dict[str, Any] | None) -> str | None:
+    """What the evaluation's numbers say, in words: per split (held-out first) the success of
+    rollout 1 and of the last rollout, and whether the later rollout does better (the agent
+    adapts to the task from what it saw) or not. None without an evaluation."""
+    if not evaluation:
+        return None
+    parts = []
+    for split in sorted(evaluation, key=lambda s: (s != "test", s)):
+        rolls = [100 * float(v) for v in evaluation[split]["success"]]
+        where = SPLIT_NAMES.get(split, f"{split} tasks")
+        if len(rolls) < 2:
+            parts.append(f"On {where} it succeeds in {rolls[0]:.1f}% of episodes.")
+            continue
+        first, last, n = rolls[0], rolls[-1], len(rolls)
+        # Compared at the precision shown, so the words never contradict the numbers.
+        gain = round(last, 1) - round(first, 1)
+        verdict = (f"rollout {n} beats rollout 1 by {gain:.1f} points: the agent adapts"
+                   if gain > 0 else
+                   f"rollout {n} does {-gain:.1f} points worse than rollout 1: no adaptation"
+                   if gain < 0 else f"rollout {n} does no better than rollout 1: no adaptation")
+        parts.append(f"On {where}, rollout 1 succeeds in {first:.1f}% of episodes and rollout "
+                     f"{n} in {last:.1f}%; {verdict}.")
+    return " ".join(parts)
 
 
 def card(path: str | Path) -> Card:

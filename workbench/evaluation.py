@@ -105,6 +105,24 @@ def _cell(est: dict[str, Any]) -> str:
     return f"{100 * est['estimate']:.1f} [{100 * bounds[0]:.1f}, {100 * bounds[1]:.1f}]"
 
 
+def ablation_gaps(ablated: Sequence[tuple[Any, dict[str, Any]]], split: str) -> list[str]:
+    """What the instruction table cannot show on `split`: per checkpoint, the ablations that
+    ran on other splits only ("checkpoints/ml10-cfohlr-s0: shuffled, constant ran on train
+    only"), so an own row alone is never mistaken for the whole comparison."""
+    out = []
+    for e, ablations in ablated:
+        missing = {m: sorted(a["splits"]) for m, a in ablations.items()
+                   if split not in a["splits"]}
+        if not missing:
+            continue
+        where = sorted({s for splits in missing.values() for s in splits})
+        out.append(f"{label(e.path)}: the {', '.join(missing)} instruction"
+                   f"{'s' if len(missing) > 1 else ''} ran on the "
+                   f"{' and '.join(where) or 'no'} split{'s' if len(where) > 1 else ''} only, "
+                   f"not on {split}")
+    return out
+
+
 def comparison_rows(summaries_: Sequence[dict[str, Any]], split: str) -> list[dict[str, str]]:
     """Rows of the per-task table: task, then success % of rollout 1 / 2 / max per variant
     ("mean [95% interval, clipped to 0..100]" over seeds when a variant has several runs)."""

@@ -24,6 +24,11 @@ MIME = {"png": "image/png", "svg": "image/svg+xml", "pdf": "application/pdf",
         "gif": "image/gif", "mp4": "video/mp4"}
 
 
+STATIC_HELP = ("Made when clicked: kaleido draws it in a Chromium it starts, which takes a few "
+               "seconds; the icon spins until the download starts")
+HTML_HELP = "Self-contained HTML (plotly.js inside), interactive; made at once"
+
+
 def figure_bytes(fig: go.Figure, fmt: str) -> bytes:
     """The figure as a PNG, SVG or PDF file, or self-contained HTML (fmt "html"). A static
     format without a usable Chromium raises RuntimeError saying why."""
@@ -66,9 +71,12 @@ def export_buttons(fig: go.Figure, name: str, key: str | None = None) -> None:
     formats = (["png", "svg", "pdf"] if export.find_browser() else []) + ["html"]
     cols = st.columns(len(formats) + 1, gap="small", width=90 * (len(formats) + 1))
     for col, fmt in zip(cols, formats):
+        # Said before the click: a static format is drawn by kaleido in a Chromium it starts
+        # (seconds), and the button's icon spins until the file comes.
         col.download_button(fmt.upper(), data=lambda fmt=fmt: figure_bytes(fig, fmt),
                             file_name=f"{base}.{fmt}", mime=MIME[fmt], key=f"export-{key}-{fmt}",
-                            on_click="ignore", type="tertiary", icon=":material/download:")
+                            on_click="ignore", type="tertiary", icon=":material/download:",
+                            help=STATIC_HELP if fmt in ("png", "svg", "pdf") else HTML_HELP)
     if len(formats) == 1:
         cols[-1].caption("no Chromium: HTML only")
 

@@ -3,8 +3,7 @@ page, opens the Replay page on that task, rollout and frame.
 
 The linking page stores a `ReplayLink` in the session and switches page; the Replay page takes
 it before it draws its widgets and sets their values from it (a widget's value cannot be set once
-it is drawn, and `st.switch_page` may not name a query parameter bound to a widget of the page
-being left, as the task selector is on both pages).
+it is drawn). The URL names the same view, so a reload reopens it.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from typing import Any
 import streamlit as st
 
 from cfohlr.analysis.replay import frame_of_transition
-from workbench.navigation import page
+from workbench import navigation
 
 LINK_KEY = "cfohlr_replay_link"
 _TASK_ID = re.compile(r"^(?P<category>.+)/(?P<instance>\d+)$")
@@ -52,13 +51,10 @@ def from_point(point: dict[str, Any], split: str, horizon: int, deterministic: b
 
 
 def _switch(link: ReplayLink) -> None:
-    # The URL names the view too (a reload reopens it): split and instance are bound only on
-    # the Replay page, so they may be given here (a value set through st.session_state before
-    # a widget's first draw does not reach the URL); the task is bound on the pages that link,
-    # so it follows its widget, which the Replay page sets from the link.
-    st.switch_page(page("replay"), query_params={"split": link.split,
-                                                  "instance": str(link.instance),
-                                                  "frame": str(link.frame)})
+    # The URL names the view too (a reload reopens it), as the Replay page writes it.
+    navigation.go("replay", {"split": link.split, "task": link.category,
+                             "instance": str(link.instance), "frame": str(link.frame)})
+    st.rerun()
 
 
 def open_replay(link: ReplayLink) -> None:

@@ -4,18 +4,19 @@ its cached load, the message shown when there is none, and progress boxes for lo
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import threading
 import time
 import uuid
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import streamlit as st
 
 from cfohlr import checkpoint as ckpt_io
-from workbench import checkpoints
-from workbench.navigation import page
+from workbench import checkpoints, navigation
 from workbench.progress import Progress
 from workbench.replay_scene import ReplayScene, ScenePool, bind_address
 from workbench.training import TrainingJob
@@ -23,6 +24,8 @@ from workbench.training import TrainingJob
 SELECTED_KEY = "cfohlr_selected_checkpoint"
 PICKER_KEY = "cfohlr_picker"
 TYPED_KEY = "cfohlr_typed_checkpoint"
+PENDING_PICK = "cfohlr_pending_pick"
+"""A folder the picker selects at its next draw (a training run that just finished)."""
 OTHER = "__other__"
 _SCENE_TOKEN = "cfohlr_replay_scene_token"
 CHECKPOINT_PARAM = "checkpoint"
@@ -32,7 +35,10 @@ CHECKPOINT_PARAM = "checkpoint"
 _BENCHMARK_LOCK = threading.Lock()
 
 
-@st.cache_resource(max_entries=6, show_spinner="Loading checkpoint ...")
+# The first load of a benchmark builds its tasks in Meta-World (tens of seconds for ML10 on a
+# slow machine): the spinner says so, rather than leaving the page still.
+@st.cache_resource(max_entries=6, show_spinner="Loading the checkpoint and, the first time, "
+                                              "building its benchmark's tasks ...")
 def _load(path: str, stamp: float) -> ckpt_io.Checkpoint:
     from cfohlr.tasks import load_benchmark
 
@@ -78,6 +84,9 @@ def sidebar() -> Path | None:
     titles = {str(e.path): e.title for e in listed}
     options = [str(e.path) for e in listed] + [OTHER]
     state = st.session_state
+    pending = state.pop(PENDING_PICK, None)
+    if pending in options:
+        state[PICKER_KEY] = pending
     if state.get(PICKER_KEY) not in options:
         state[PICKER_KEY] = _initial_choice(listed, options)
     with st.sidebar:
@@ -145,6 +154,30 @@ def to_url(param: str, value: str | None) -> None:
         st.query_params[param] = value
 
 
+def from_url(key: str, param: str, cast: Callable[[str], Any] = str) -> None:
+    """Seed a keyed widget's value from the URL's `param` (a reload, a shared link) where the
+    session holds none yet; an unreadable value is left out (the widget starts at its
+    default). The page draws the widget without a value= of its own, and writes the value back
+    with to_url, so the page and its URL never disagree."""
+    if key in st.session_state or param not in st.query_params:
+        return
+    try:
+        st.session_state[key] = cast(st.query_params[param])
+    except ValueError:
+        pass
+
+
+def options_key(base: str, options: Sequence[str]) -> str:
+    """The key of a selector for this set of options (BASE-<digest of the options>).
+
+    Streamlit keeps a keyed widget's identity when its options change, and the browser went on
+    showing (and sending back) a value of the old options: after the Tasks changed from train
+    to test, the latent page's selector still named a train class while the plot drew a test
+    one. A new option set now makes a new widget, seeded from the URL."""
+    digest = hashlib.sha1("\x1f".join(map(str, options)).encode()).hexdigest()[:8]
+    return f"{base}-{digest}"
+
+
 def keep_valid(key: str, options: list) -> None:
     """Drop a keyed widget's stored value that is not among its options now (another
     checkpoint, split or task class), so the widget starts at its first option instead."""
@@ -199,7 +232,7 @@ def no_checkpoint() -> None:
         "about 15 s), or run `cfohlr train --preset smoke --out runs/smoke`, or type a "
         f"checkpoint folder in the sidebar. The picker searches {roots} "
         f"(set `{checkpoints.ROOTS_ENV}` to search elsewhere).", icon=":material/info:")
-    st.page_link(page("training"), label="Go to Training", icon=":material/model_training:")
+    navigation.link("training", "Go to Training")
 
 
 @contextlib.contextmanager

@@ -10,7 +10,7 @@ paper's figure set for a checkpoint; cfohlr.analysis.export writes figures to fi
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -214,12 +214,16 @@ def _fmt(v: float) -> str:
 # Gates
 
 
-def gate_heatmap_figure(table: GateTable) -> go.Figure:
-    """Heatmap of alpha (instructions x experts) with each row's gate entropy."""
+def gate_heatmap_figure(table: GateTable, held_out: Collection[str] = ()) -> go.Figure:
+    """Heatmap of alpha (instructions x experts) with each row's gate entropy; rows named in
+    `held_out` (classes training never saw) are marked "held out", the others "train" when
+    there are both."""
     alpha = table.alpha
     K = alpha.shape[1]
     ent = table.entropy
-    rows = [f"{lab} (H={e:.2f})" for lab, e in zip(table.labels, ent)]
+    mark = ({lab: " · held out" if lab in held_out else " · train" for lab in table.labels}
+            if held_out else {})
+    rows = [f"{lab}{mark.get(lab, '')} (H={e:.2f})" for lab, e in zip(table.labels, ent)]
     fig = go.Figure(go.Heatmap(
         z=alpha, x=[f"expert {j}" for j in range(K)], y=rows, zmin=0.0, zmax=1.0,
         colorscale="Viridis", colorbar={"title": "alpha"},

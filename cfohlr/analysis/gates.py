@@ -77,10 +77,11 @@ def load_encoder(name: str = "all-MiniLM-L6-v2") -> Any:
     return shared_encoder(name)
 
 
-def embed(ck: ckpt_io.Checkpoint, texts: Sequence[str], encoder: Any = None
-          ) -> tuple[torch.Tensor, list[str], list[str]]:
+def embed(ck: ckpt_io.Checkpoint, texts: Sequence[str], encoder: Any = None,
+          names: Sequence[str] | None = None) -> tuple[torch.Tensor, list[str], list[str]]:
     """Embed instructions with the checkpoint's sentence model: (emb (N, D), clean texts, notes).
-    Notes include the encoder's token truncation."""
+    Notes include the encoder's token truncation; with several texts each note starts with the
+    text's name (names[i], as the reader knows it; "text i" without names)."""
     encoder = encoder or load_encoder(ck.cfg.model.sentence_encoder)
     if encoder.dim != ck.agent.instr_dim:
         raise InstructionError(f"sentence model {encoder.name!r} gives {encoder.dim}-wide "
@@ -89,7 +90,8 @@ def embed(ck: ckpt_io.Checkpoint, texts: Sequence[str], encoder: Any = None
     for i, t in enumerate(texts):
         c, n = prepare_instruction(t)
         clean.append(c)
-        notes += [f"text {i}: {x}" if len(texts) > 1 else x for x in n]
+        name = names[i] if names is not None else f"text {i}"
+        notes += [f"{name}: {x}" if len(texts) > 1 else x for x in n]
     with warnings.catch_warnings(record=True) as caught, torch_threads_set(1):
         warnings.simplefilter("always")
         emb = encoder.encode(clean)
@@ -145,7 +147,7 @@ def instruction_gates(checkpoint: str | Path | ckpt_io.Checkpoint, texts: Sequen
     require_gate(ck)
     if not texts:
         raise InstructionError("no instructions given")
-    emb, clean, notes = embed(ck, texts, encoder)
+    emb, clean, notes = embed(ck, texts, encoder, labels)
     with torch_threads_set(1):
         alpha = ck.agent.gate_weights(emb.to(ck.cfg.device)).cpu().numpy().astype(np.float32)
     names = list(labels) if labels is not None else [f"text {i}" for i in range(len(texts))]
@@ -202,9 +204,11 @@ class GateDiff:
 
 
 def gate_difference(checkpoint: str | Path | ckpt_io.Checkpoint, text_a: str, text_b: str,
-                    encoder: Any = None) -> GateDiff:
-    """Gate weights of two instructions and how they differ."""
-    table = instruction_gates(checkpoint, [text_a, text_b], ["a", "b"], encoder)
+                    encoder: Any = None, names: tuple[str, str] = ("text A", "text B")
+                    ) -> GateDiff:
+    """Gate weights of two instructions and how they differ; `names` start their notes (a
+    truncated or non-ASCII text), so a note says which text it is about."""
+    table = instruction_gates(checkpoint, [text_a, text_b], list(names), encoder)
     return GateDiff((table.texts[0], table.texts[1]), table.alpha[0], table.alpha[1], table.notes)
 
 

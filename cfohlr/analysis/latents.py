@@ -113,6 +113,35 @@ def request_key(ck: ckpt_io.Checkpoint, request: dict[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def _selection(ck: ckpt_io.Checkpoint, bench: Any, tasks: Sequence[str] | None,
+               split: str | None, classes: Sequence[str] | None, goals: int | None,
+               deterministic: bool, horizon: int | None, seed: int
+               ) -> tuple[tuple[Any, ...], int, Path]:
+    """The tasks a latent request selects, its horizon and its cache file."""
+    if tasks is not None:
+        specs = tuple(find_task(bench, t, split) for t in tasks)
+    else:
+        specs = select_tasks(bench, split or "train", classes, goals)
+    if not specs:
+        raise TaskSelectionError("no tasks selected")
+    H = horizon or ck.cfg.env.horizon
+    request = {"kind": "latents", "tasks": [f"{t.split}:{t.task_id}" for t in specs],
+               "deterministic": deterministic, "horizon": H, "n_roll": ck.cfg.env.n_roll,
+               "seed": seed}
+    return specs, H, Path(ck.path) / CACHE_DIR / f"latents-{request_key(ck, request)}.npz"
+
+
+def latents_cache_file(ck: ckpt_io.Checkpoint, *, split: str | None = None,
+                       goals: int | None = 5, deterministic: bool = True, seed: int = 0,
+                       horizon: int | None = None) -> Path:
+    """Where collect_latents caches this request (it may not exist yet): a page can show a
+    collection done before without running anything."""
+    from cfohlr.tasks import load_benchmark
+
+    return _selection(ck, load_benchmark(ck.cfg.env), None, split, None, goals, deterministic,
+                      horizon, seed)[2]
+
+
 def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
                     tasks: Sequence[str] | None = None, *, split: str | None = None,
                     classes: Sequence[str] | None = None, goals: int | None = 5,
@@ -134,17 +163,8 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))
     bench = load_benchmark(ck.cfg.env)
-    if tasks is not None:
-        specs = tuple(find_task(bench, t, split) for t in tasks)
-    else:
-        specs = select_tasks(bench, split or "train", classes, goals)
-    if not specs:
-        raise TaskSelectionError("no tasks selected")
-    H = horizon or ck.cfg.env.horizon
-    request = {"kind": "latents", "tasks": [f"{t.split}:{t.task_id}" for t in specs],
-               "deterministic": deterministic, "horizon": H, "n_roll": ck.cfg.env.n_roll,
-               "seed": seed}
-    file = Path(ck.path) / CACHE_DIR / f"latents-{request_key(ck, request)}.npz"
+    specs, H, file = _selection(ck, bench, tasks, split, classes, goals, deterministic, horizon,
+                                seed)
     if cache and file.exists():
         try:
             return LatentSet.load(file)
