@@ -469,6 +469,9 @@ def test_typing_an_instruction_changes_the_gate_chart(page: sync_api.Page, serve
     _no_exception(page)
 
 
+# slow: it records two meta-episodes; the one-scene replay test above drives the same viser
+# canvas, and tests/test_workbench_links.py the side-by-side logic (AppTest).
+@pytest.mark.slow
 def test_a_counterfactual_replays_side_by_side(page: sync_api.Page, server: str) -> None:
     """Expert gates: edit the instruction, then "Replay side by side in 3-D" records both
     episodes and plays them in one scene, with the gate weights of both beside it."""
