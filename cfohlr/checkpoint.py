@@ -368,6 +368,12 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("env", "double_buffer"): False,
     ("train", "overlap_vae"): False,
     ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
+    # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
+    ("vae", "reduction"): "ours",
+    ("vae", "grad_clip"): 0.0,
+    ("vae", "tbptt"): 0,
+    ("vae", "decoder_next_state"): False,
+    ("vae", "decoder_dropout"): 0.0,
 }
 
 # Levers that became core options: (lever, field) -> (section, name). A config.json written while

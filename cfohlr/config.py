@@ -199,6 +199,42 @@ class VAEConfig:
     decoding every step from every latent is quadratic in T)."""
     decode_timesteps: int = 64
     """Transitions decoded per sampled latent (ours)."""
+    reduction: Literal["ours", "varibad", "sdvt"] = "ours"
+    """How the ELBO's terms reduce over the M sampled ELBO timesteps, the D decoded transitions
+    and the B meta-episodes of a batch (the state error is averaged over its dimensions in
+    "varibad" and "sdvt"):
+    "ours" = each ELBO timestep's reconstruction reduced over D as `reconstruction` says, plus
+    kl_weight x its KL, then the mean over M and B (the shipped checkpoints' objective);
+    "varibad" = lmzintgraf/varibad's `compute_loss` with vae_avg_elbo_terms and
+    vae_avg_reconstruction_terms off: reconstruction summed over M and D, averaged over B; KL
+    summed over M and over B (so the KL weighs B times its kl_weight against one meta-episode's
+    reconstruction);
+    "sdvt" = the same code with both averaging flags on, as SDVT's ML10 configs set them:
+    reconstruction and KL averaged over M, D and B. SDVT's GMVAE averages its KL over the batch
+    (gauss and cat coefficients 1, so kl_weight 1); SDVT's VariBAD config (args_ml10_VariBAD.py)
+    sums it over its 10 trajectories with kl_weight 0.1, which is kl_weight 1 here at a batch of 10.
+    `reconstruction` applies to "ours" only."""
+    grad_clip: float = 0.0
+    """Clip the gradient norm of each VAE part (encoder, prior, reward decoder, state decoder,
+    task decoder) to this value before each VAE step, each part on its own as VariBAD and SDVT
+    do (their encoder_max_grad_norm / decoder_max_grad_norm: 1.0); 0 = no clipping (ours, the
+    shipped checkpoints)."""
+    tbptt: int = 0
+    """Truncated backpropagation through time in the VAE update: the GRU's hidden state is
+    detached every this many transitions of a meta-episode, so no gradient reaches further back
+    than the last cut (VariBAD and SDVT: tbptt_stepsize 50); 0 = backpropagate through the whole
+    meta-episode (ours, the shipped checkpoints). The forward pass, hence the beliefs, is the same."""
+    decoder_next_state: bool = False
+    """The reward decoder also reads s_{t+1}: input [z, e_s(s_t), e_a(a_t), e_s(s_{t+1})] with
+    one state embedding shared by s_t and s_{t+1} (VariBAD and SDVT: [z, s_{t+1}, a_t, s_t]);
+    False = [z, e_s(s_t), e_a(a_t)] (ours, the shipped checkpoints). It changes the reward
+    decoder's first layer, so it must be known when the agent is built
+    (cfohlr.models.decoder.build_reward_decoder)."""
+    decoder_dropout: float = 0.0
+    """Dropout probability on the decoders' non-latent inputs (the embeddings of s_t, a_t and,
+    with decoder_next_state, s_{t+1}), drawn independently for every decoded (latent,
+    transition) pair while training; off in eval mode (SDVT: dropout_rate 0.7; VariBAD and
+    SDVT's VariBAD config: 0; ours: 0, the shipped checkpoints)."""
 
 
 @dataclass(frozen=True)
@@ -399,6 +435,9 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "vae.updates_per_iter": (1, None, False),
     "vae.elbo_timesteps": (1, None, False),
     "vae.decode_timesteps": (1, None, False),
+    "vae.grad_clip": (0, None, False),
+    "vae.tbptt": (0, None, False),
+    "vae.decoder_dropout": (0, 1, False),
     "train.total_env_steps": (1, None, False),
     "train.checkpoint_every": (1, None, False),
     "train.torch_threads": (1, None, False),

@@ -63,8 +63,13 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
                       sum_k q(y=k | h_t) KL(q(z | h_t, k) || p(z | k))
         kl_y        = KL(q(y | h_t) || uniform) (mixture only)
     elbo = mean over (t, b) of reward_loss_coef * reward_loss + state_loss_coef * state_loss
-           + kl_weight * (kl_z + kl_y); VariBAD sums over ELBO timesteps instead, which only scales
-           the whole (Adam is invariant to that) but would weigh the contrastive terms down.
+           + kl_weight * (kl_z + kl_y)   (vae.reduction "ours"). vae.reduction "varibad" / "sdvt"
+           reduce the same squared errors and KLs as the reference repositories do
+           (`reference_reduction`): then reward_loss, state_loss and the KL are scalars, and
+           `reconstruction` is not used. Note that "varibad" sums the KL over the batch too.
+    vae.tbptt truncates the GRU's backpropagation (TaskEncoder.sequence detach_every);
+    vae.decoder_dropout drops the decoders' non-latent embeddings per decoded pair (training
+    mode only); a reward decoder built with next_state reads s_{t+1} as well.
     hcr, lcr on the posterior means at the sampled t >= 1 (t = 0 is the same for every task).
     loss = elbo [+ lambda_hcr * hcr + lambda_lcr * lcr if cfg.use_hlc] [+ the experimental task
     decoder's loss]. hcr and lcr are always reported (without gradient when use_hlc is False).
@@ -75,7 +80,11 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     n_steps = batch.actions.shape[0]
     device = batch.actions.device
     enc = agent.encoder
-    hs = enc.sequence(batch.next_obs, batch.actions, batch.rewards)             # (T+1, B, H)
+    if vae_cfg.decoder_next_state and not agent.reward_decoder.next_state:
+        raise ValueError("vae.decoder_next_state is on but the agent's reward decoder does not "
+                         "read s_{t+1}: build it with cfohlr.models.decoder.build_reward_decoder")
+    hs = enc.sequence(batch.next_obs, batch.actions, batch.rewards,
+                      detach_every=vae_cfg.tbptt)                                # (T+1, B, H)
     n_lat = min(vae_cfg.elbo_timesteps, n_steps + 1)
     t_idx = torch.randperm(n_steps + 1, device=device)[:n_lat].sort().values
     post = enc.posterior(hs[t_idx])                                              # (M, B, ...)
@@ -84,18 +93,30 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     z = enc.sample(post)                                                         # (M, B, L)
     n_dec = min(vae_cfg.decode_timesteps, n_steps)
     d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
-    r_hat = agent.reward_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
+    drop = vae_cfg.decoder_dropout
+    r_hat = agent.reward_decoder.decode_pairs(
+        z, batch.prev_obs, batch.actions, d_idx, dropout=drop,
+        next_obs=batch.next_obs if agent.reward_decoder.next_state else None)
     r_err = (r_hat - batch.rewards[d_idx]).pow(2).sum(-1)                        # (M, D, B)
-    summed = vae_cfg.reconstruction == "sum"
-    reward_loss = r_err.sum(1) if summed else r_err.mean(1)                      # (M, B)
+    s_err = None
     if agent.state_decoder is not None:
-        s_hat = agent.state_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx)
+        s_hat = agent.state_decoder.decode_pairs(z, batch.prev_obs, batch.actions, d_idx,
+                                                 dropout=drop)
         s_err = (s_hat - batch.next_obs[d_idx]).pow(2)                           # (M, D, B, S)
-        state_loss = s_err.mean(-1).sum(1) if summed else s_err.sum(-1).mean(1)  # (M, B)
+    if vae_cfg.reduction == "ours":
+        summed = vae_cfg.reconstruction == "sum"
+        reward_loss = r_err.sum(1) if summed else r_err.mean(1)                  # (M, B)
+        if s_err is not None:
+            state_loss = s_err.mean(-1).sum(1) if summed else s_err.sum(-1).mean(1)  # (M, B)
+        else:
+            state_loss = torch.zeros_like(reward_loss)
+        elbo = (vae_cfg.reward_loss_coef * reward_loss + vae_cfg.state_loss_coef * state_loss
+                + vae_cfg.kl_weight * (kl_z + kl_y)).mean()
     else:
-        state_loss = torch.zeros_like(reward_loss)
-    elbo = (vae_cfg.reward_loss_coef * reward_loss + vae_cfg.state_loss_coef * state_loss
-            + vae_cfg.kl_weight * (kl_z + kl_y)).mean()
+        reward_loss, state_loss, kl_loss = reference_reduction(
+            vae_cfg.reduction, r_err, None if s_err is None else s_err.mean(-1), kl_z + kl_y)
+        elbo = (vae_cfg.reward_loss_coef * reward_loss + vae_cfg.state_loss_coef * state_loss
+                + vae_cfg.kl_weight * kl_loss)
 
     keep = t_idx >= 1
     mean, _ = enc.moments(post)
@@ -123,6 +144,28 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
         metrics |= task_metrics
     metrics["total"] = loss
     return loss, {k: float(v.detach()) for k, v in metrics.items()}
+
+
+def reference_reduction(convention: str, r_err: Tensor, s_err: Tensor | None, kl: Tensor
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+    """The reference repositories' reductions of the ELBO terms (vae.reduction "varibad" or
+    "sdvt"; lmzintgraf/varibad and SDVT `compute_loss`, vae_avg_elbo_terms =
+    vae_avg_reconstruction_terms = False resp. True).
+
+    r_err (M, D, B) squared reward errors of M ELBO timesteps x D decoded transitions x B
+    meta-episodes; s_err (M, D, B) state errors averaged over the state's dimensions, or None;
+    kl (M, B) the KL of each ELBO timestep -> scalars (reward, state, kl):
+      "varibad": reward = mean_B sum_M sum_D r_err, state likewise, kl = sum_B sum_M kl;
+      "sdvt":    reward = mean_{M, D, B} r_err, state likewise, kl = mean_{M, B} kl.
+    """
+    if convention == "varibad":
+        reward = r_err.sum((0, 1)).mean()
+        state = s_err.sum((0, 1)).mean() if s_err is not None else r_err.new_zeros(())
+        return reward, state, kl.sum()
+    if convention == "sdvt":
+        state = s_err.mean() if s_err is not None else r_err.new_zeros(())
+        return r_err.mean(), state, kl.mean()
+    raise ValueError(f"unknown ELBO reduction {convention!r}: ours, varibad or sdvt")
 
 
 def _kl_terms(agent: Agent, hs: Tensor, t_idx: Tensor, post: Posterior, kl_to: str
@@ -211,7 +254,40 @@ def vae_update(agent: Agent, optimizer: torch.optim.Optimizer, buffer: VAEBuffer
         if train:
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if cfg.vae.grad_clip > 0:
+                metrics |= clip_vae_gradients(agent, cfg.vae.grad_clip)
             optimizer.step()
+        elif cfg.vae.grad_clip > 0:  # no step: the same columns, no gradient
+            metrics |= {f"grad_norm_{name}": 0.0 for name, _ in _clip_parts(agent)}
         for k, v in metrics.items():
             sums[k] = sums.get(k, 0.0) + float(v)
     return {f"vae/{k}": v / n for k, v in sums.items()}
+
+
+VAE_CLIP_PARTS: tuple[str, ...] = ("encoder", "latent_prior", "reward_decoder", "state_decoder",
+                                   "task_decoder")
+"""The VAE parts whose gradient norms vae.grad_clip clips, each on its own (VariBAD and SDVT clip
+the encoder and each decoder separately)."""
+
+
+def _clip_parts(agent: Agent) -> list[tuple[str, list[torch.nn.Parameter]]]:
+    """(name, parameters) of the VAE parts the agent has that have parameters."""
+    parts = []
+    for name in VAE_CLIP_PARTS:
+        part = getattr(agent, name, None)
+        params = [] if part is None else list(part.parameters())
+        if params:
+            parts.append((name, params))
+    return parts
+
+
+def clip_vae_gradients(agent: Agent, max_norm: float) -> dict[str, float]:
+    """Clip the gradient norm of each VAE part (VAE_CLIP_PARTS; absent or parameter-free ones
+    skipped) to max_norm, in place -> {"grad_norm_<part>": its norm before clipping} (0 for a
+    part without gradients), so that a run's progress columns do not depend on the batch."""
+    norms: dict[str, float] = {}
+    for name, params in _clip_parts(agent):
+        with_grad = [p for p in params if p.grad is not None]
+        norms[f"grad_norm_{name}"] = (float(torch.nn.utils.clip_grad_norm_(with_grad, max_norm))
+                                      if with_grad else 0.0)
+    return norms

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from cfohlr.config import Config
 from cfohlr.experimental import task_decoder
-from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder
+from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, build_reward_decoder
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
 from cfohlr.models.normalization import RunningMeanStd
@@ -62,9 +62,7 @@ class Agent(nn.Module):
         # VAE. Construction order is fixed so that torch.manual_seed fixes every weight.
         self.encoder = TaskEncoder(obs_dim, act_dim, m, n_components)
         self.latent_prior = MixturePrior(n_components, m.latent_dim)
-        self.reward_decoder = TransitionDecoder(m.latent_dim, obs_dim, act_dim, 1,
-                                                m.decoder_hidden, m.state_embed_dim,
-                                                m.action_embed_dim)
+        self.reward_decoder = build_reward_decoder(m, cfg.vae, obs_dim, act_dim)
         self.state_decoder = (TransitionDecoder(m.latent_dim, obs_dim, act_dim, obs_dim,
                                                 m.decoder_hidden, m.state_embed_dim,
                                                 m.action_embed_dim)

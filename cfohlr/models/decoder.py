@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cfohlr.config import ModelConfig, VAEConfig
+
 _ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
 
 
@@ -96,41 +98,86 @@ class TransitionDecoder(nn.Module):
     """p(x | s_t, a_t, z) for x = r_{t+1} (out_dim 1) or s_{t+1} (out_dim obs_dim): a Gaussian of
     fixed unit variance, so its negative log-likelihood is a squared error.
 
-    Input: [z, relu(E_s s_t), relu(E_a a_t)] -> MLP (ReLU) -> x. The first layer is split into a
-    z part and a transition part so that `decode_pairs` can decode many (latent, transition) pairs
-    without materialising their concatenation.
+    Input: [z, relu(E_s s_t), relu(E_a a_t)] -> MLP (ReLU) -> x; with next_state (the reward
+    decoder of VariBAD and SDVT, vae.decoder_next_state) also relu(E_s s_{t+1}), through the same
+    state embedding E_s: [z, e_s(s_t), e_a(a_t), e_s(s_{t+1})]. The first layer is split into a z
+    part and a transition part so that `decode_pairs` can decode many (latent, transition) pairs
+    without materialising their concatenation. `dropout` (SDVT's dropout_rate, on the non-latent
+    embeddings) acts in training mode only; with it on, the embeddings are gathered per pair so
+    that every (latent, transition) pair draws its own mask, as in SDVT's expanded batches.
     """
 
     def __init__(self, latent_dim: int, obs_dim: int, act_dim: int, out_dim: int,
-                 hidden: Sequence[int], state_embed_dim: int, action_embed_dim: int) -> None:
+                 hidden: Sequence[int], state_embed_dim: int, action_embed_dim: int,
+                 next_state: bool = False) -> None:
         super().__init__()
         if not hidden:
             raise ValueError("decoder_hidden must have at least one layer")
         self.state_embed = nn.Linear(obs_dim, state_embed_dim)
         self.action_embed = nn.Linear(act_dim, action_embed_dim)
+        self.next_state = next_state
         in_dim = latent_dim + state_embed_dim + action_embed_dim
-        # One Linear over the concatenation [z, e_s, e_a], applied as two matmuls.
+        if next_state:
+            in_dim += state_embed_dim
+        # One Linear over the concatenation [z, e_s, e_a(, e_s')], applied as two matmuls.
         self.first = nn.Linear(in_dim, hidden[0])
         self.latent_dim = latent_dim
         self.rest = MLP(hidden[0], hidden[1:], out_dim, activation="relu")
 
-    def _transition_part(self, obs: Tensor, action: Tensor) -> Tensor:
-        e = torch.cat([torch.relu(self.state_embed(obs)), torch.relu(self.action_embed(action))], -1)
+    def _embeddings(self, obs: Tensor, action: Tensor, next_obs: Tensor | None) -> Tensor:
+        """(..., E): the non-latent inputs [e_s(s_t), e_a(a_t)(, e_s(s_{t+1}))]."""
+        parts = [torch.relu(self.state_embed(obs)), torch.relu(self.action_embed(action))]
+        if self.next_state:
+            if next_obs is None:
+                raise ValueError("this decoder reads s_{t+1} (next_state=True): pass next_obs")
+            parts.append(torch.relu(self.state_embed(next_obs)))
+        return torch.cat(parts, -1)
+
+    def _project(self, e: Tensor) -> Tensor:
         return F.linear(e, self.first.weight[:, self.latent_dim:], self.first.bias)
+
+    def _transition_part(self, obs: Tensor, action: Tensor, next_obs: Tensor | None = None
+                         ) -> Tensor:
+        return self._project(self._embeddings(obs, action, next_obs))
 
     def _latent_part(self, z: Tensor) -> Tensor:
         return F.linear(z, self.first.weight[:, : self.latent_dim])
 
-    def forward(self, z: Tensor, obs: Tensor, action: Tensor) -> Tensor:
-        """z (..., L), obs (..., obs_dim) raw state, action (..., act_dim) -> prediction (..., out)."""
-        return self.rest(torch.relu(self._latent_part(z) + self._transition_part(obs, action)))
+    def _dropping(self, dropout: float) -> bool:
+        return dropout > 0.0 and self.training
 
-    def decode_pairs(self, z: Tensor, obs: Tensor, action: Tensor, idx: Tensor) -> Tensor:
+    def forward(self, z: Tensor, obs: Tensor, action: Tensor, next_obs: Tensor | None = None,
+                dropout: float = 0.0) -> Tensor:
+        """z (..., L), obs (..., obs_dim) raw state, action (..., act_dim), next_obs
+        (..., obs_dim) raw s_{t+1} (needed with next_state) -> prediction (..., out). dropout:
+        probability of zeroing each non-latent embedding unit (training mode only)."""
+        e = self._embeddings(obs, action, next_obs)
+        if self._dropping(dropout):
+            e = F.dropout(e, dropout, training=True)
+        return self.rest(torch.relu(self._latent_part(z) + self._project(e)))
+
+    def decode_pairs(self, z: Tensor, obs: Tensor, action: Tensor, idx: Tensor,
+                     next_obs: Tensor | None = None, dropout: float = 0.0) -> Tensor:
         """Decode transitions idx[m] of every meta-episode from latent z[m].
 
-        z (M, B, L), obs (T, B, obs_dim), action (T, B, act_dim), idx (M, D) long in [0, T)
-        -> prediction (M, D, B, out). The transition part is computed once per step and gathered.
+        z (M, B, L), obs (T, B, obs_dim), action (T, B, act_dim), idx (M, D) long in [0, T),
+        next_obs (T, B, obs_dim) (needed with next_state) -> prediction (M, D, B, out). Without
+        dropout the transition part is computed once per step and gathered; with dropout (training
+        mode) the embeddings are gathered to (M, D, B, E) and every pair gets its own mask.
         """
-        u = self._transition_part(obs, action)                  # (T, B, H0)
-        pre = u[idx] + self._latent_part(z).unsqueeze(1)         # (M, D, B, H0)
+        if self._dropping(dropout):
+            e = F.dropout(self._embeddings(obs, action, next_obs)[idx], dropout, training=True)
+            pre = self._project(e) + self._latent_part(z).unsqueeze(1)    # (M, D, B, H0)
+        else:
+            u = self._transition_part(obs, action, next_obs)              # (T, B, H0)
+            pre = u[idx] + self._latent_part(z).unsqueeze(1)               # (M, D, B, H0)
         return self.rest(torch.relu(pre))
+
+
+def build_reward_decoder(model: ModelConfig, vae: VAEConfig, obs_dim: int, act_dim: int
+                         ) -> TransitionDecoder:
+    """The reward decoder p(r_{t+1} | ...) a config asks for: reads s_{t+1} when
+    vae.decoder_next_state (VariBAD / SDVT), else (s_t, a_t) only."""
+    return TransitionDecoder(model.latent_dim, obs_dim, act_dim, 1, model.decoder_hidden,
+                             model.state_embed_dim, model.action_embed_dim,
+                             next_state=vae.decoder_next_state)

@@ -96,12 +96,26 @@ class TaskEncoder(nn.Module):
                               g.weight_ih_l0, g.weight_hh_l0, g.bias_ih_l0, g.bias_hh_l0)
 
     def sequence(self, next_obs: Tensor, action: Tensor, reward: Tensor,
-                 hidden: Tensor | None = None) -> Tensor:
+                 hidden: Tensor | None = None, detach_every: int = 0) -> Tensor:
         """Whole meta-episodes: next_obs (T, B, obs_dim), action (T, B, act_dim), reward (T, B, 1),
-        hidden (B, H) or None for h_0 = 0 -> hiddens (T + 1, B, H), row 0 the initial hidden."""
+        hidden (B, H) or None for h_0 = 0 -> hiddens (T + 1, B, H), row 0 the initial hidden.
+
+        detach_every = N > 0: truncated backpropagation through time (VariBAD's tbptt_stepsize):
+        the GRU runs in chunks of N transitions and the hidden state handed from one chunk to the
+        next is detached, so gradients reach at most N - 1 transitions back. The values are
+        those of the untruncated pass (to float rounding); 0 = one pass, full backpropagation."""
         if hidden is None:
             hidden = self.initial_hidden(next_obs.shape[1])
-        out, _ = self.gru(self.embed(next_obs, action, reward), hidden.unsqueeze(0))
+        x = self.embed(next_obs, action, reward)
+        if detach_every <= 0 or detach_every >= x.shape[0]:
+            out, _ = self.gru(x, hidden.unsqueeze(0))
+        else:
+            chunks, h = [], hidden.unsqueeze(0)
+            for lo in range(0, x.shape[0], detach_every):
+                piece, h = self.gru(x[lo:lo + detach_every], h)
+                chunks.append(piece)
+                h = h.detach()
+            out = torch.cat(chunks, dim=0)
         return torch.cat([hidden.unsqueeze(0), out], dim=0)
 
     def posterior(self, hidden: Tensor) -> Posterior:
