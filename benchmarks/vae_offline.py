@@ -77,7 +77,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from cfohlr.config import Config, from_dict, preset, to_dict, validate  # noqa: E402
+from cfohlr.config import Config, preset, to_dict, with_fields  # noqa: E402
 
 SEQ_KEYS = ("prev_obs", "actions", "rewards", "next_obs", "rollout_done")
 READOUT_STEPS = (50, 200, 500)
@@ -266,48 +266,6 @@ ARMS: dict[str, dict[str, Any]] = {
 """Named sets of config overrides ("section.field": value) for `fit --arm`, on the ml1 preset."""
 
 
-def _parse_value(text: str, hint: Any) -> Any:
-    """A command-line value for a config field of annotation `hint` (bool, int, float, str,
-    Literal, tuple of ints written "64,64,32")."""
-    import typing
-
-    origin = typing.get_origin(hint)
-    if hint is bool:
-        if text.lower() not in ("true", "false", "1", "0"):
-            raise SystemExit(f"expected true or false, got {text!r}")
-        return text.lower() in ("true", "1")
-    if hint is int:
-        return int(text)
-    if hint is float:
-        return float(text)
-    if origin is tuple:
-        return tuple(int(v) for v in text.split(",") if v)
-    if origin is typing.Literal or hint is str:
-        return text
-    raise SystemExit(f"cannot parse a value for a field of type {hint}")
-
-
-def apply_overrides(cfg: Config, overrides: dict[str, Any]) -> Config:
-    """cfg with "section.field" (or "field") -> value replaced; string values are parsed by the
-    field's annotation. Unknown names raise SystemExit."""
-    from typing import get_type_hints
-
-    data = to_dict(cfg)
-    for key, value in overrides.items():
-        *path, name = key.split(".")
-        node, cls = data, Config
-        for part in path:
-            if part not in node or not isinstance(node[part], dict):
-                raise SystemExit(f"unknown config section {part!r} in {key!r}")
-            cls = get_type_hints(cls)[part]
-            node = node[part]
-        if name not in node:
-            raise SystemExit(f"unknown config field {key!r}")
-        node[name] = _parse_value(value, get_type_hints(cls)[name]) if isinstance(value, str) \
-            else value
-    return validate(from_dict(data))
-
-
 def arm_config(arm: str, sets: Sequence[str], variant: str) -> tuple[Config, dict[str, Any]]:
     """The ml1 preset with `variant`, the arm's overrides and then `sets` ("key=value")
     -> (config, every override applied)."""
@@ -319,7 +277,7 @@ def arm_config(arm: str, sets: Sequence[str], variant: str) -> tuple[Config, dic
         if not sep:
             raise SystemExit(f"--set needs key=value, got {item!r}")
         overrides[key.strip()] = value.strip()
-    return apply_overrides(preset("ml1"), overrides), overrides
+    return with_fields(preset("ml1"), overrides), overrides
 
 
 # ------------------------------------------------------------------------------------ fit

@@ -447,6 +447,47 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
 }
 
 
+def _parse_value(text: str, hint: Any) -> Any:
+    """A command-line value for a config field of annotation `hint` (bool, int, float, str,
+    Literal, tuple of ints written "64,64,32")."""
+    import typing
+
+    origin = typing.get_origin(hint)
+    if hint is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise SystemExit(f"expected true or false, got {text!r}")
+        return text.lower() in ("true", "1")
+    if hint is int:
+        return int(text)
+    if hint is float:
+        return float(text)
+    if origin is tuple:
+        return tuple(int(v) for v in text.split(",") if v)
+    if origin is typing.Literal or hint is str:
+        return text
+    raise SystemExit(f"cannot parse a value for a field of type {hint}")
+
+
+def with_fields(cfg: Config, overrides: dict[str, Any]) -> Config:
+    """cfg with "section.field" (or "field") -> value replaced, validated; string values are
+    parsed by the field's annotation (benchmarks' and tests' `key=value` overrides; the CLI
+    parses with tyro). Unknown names raise SystemExit."""
+    data = to_dict(cfg)
+    for key, value in overrides.items():
+        *path, name = key.split(".")
+        node, cls = data, Config
+        for part in path:
+            if part not in node or not isinstance(node[part], dict):
+                raise SystemExit(f"unknown config section {part!r} in {key!r}")
+            cls = get_type_hints(cls)[part]
+            node = node[part]
+        if name not in node:
+            raise SystemExit(f"unknown config field {key!r}")
+        node[name] = _parse_value(value, get_type_hints(cls)[name]) if isinstance(value, str) \
+            else value
+    return validate(from_dict(data))
+
+
 def _type_problem(value: Any, hint: Any) -> str | None:
     """Why `value` does not fit the annotation `hint` (None when it fits or hint is exotic)."""
     import types

@@ -41,24 +41,10 @@ held to SSE4.2 move progress.csv by at most 9e-5, weight norms by 1.4e-6 and wei
 2.9e-4; ppo.value_coef 0.5 -> 0.55 moves them by 2.3e-2, 3.4e-3 and 1.0e-2."""
 
 
-def _with(cfg, change: str):
-    """`cfg` with one "section.field=value" changed (value parsed as the field's current type)."""
-    path, value = change.split("=", 1)
-    *sections, name = path.split(".")
-    parents = [cfg]
-    for sec in sections:
-        parents.append(getattr(parents[-1], sec))
-    old = getattr(parents[-1], name)
-    new = type(old)(value) if not isinstance(old, bool) else value.lower() in ("1", "true")
-    for sec, parent in zip(reversed([*sections, name]), reversed(parents)):
-        new = dataclasses.replace(parent, **{sec: new})
-    return new
-
-
 def train_case(case: str, out: Path, changes: tuple[str, ...] = ()) -> Path:
     """Train reference case `case` into `out` (one update thread, so bits repeat on one machine),
     with `changes` ("section.field=value") applied: how a method change is measured."""
-    from cfohlr.config import preset
+    from cfohlr.config import preset, with_fields
     from cfohlr.train import Trainer
 
     if case == "smoke":
@@ -70,8 +56,7 @@ def train_case(case: str, out: Path, changes: tuple[str, ...] = ()) -> Path:
     else:
         raise ValueError(f"unknown reference case {case!r} (one of {', '.join(CASES)})")
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, update_threads=1))
-    for change in changes:
-        cfg = _with(cfg, change)
+    cfg = with_fields(cfg, dict(change.split("=", 1) for change in changes))
     Trainer(cfg, out, quiet=True).run()
     return out
 
