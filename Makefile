@@ -35,8 +35,10 @@ $(STAMP): pyproject.toml
 
 # lint-imports first: the import contracts of pyproject.toml ([tool.importlinter]).
 # pytest-xdist runs one test file per core (--dist loadfile keeps a file's module fixtures,
-# such as the browser test's server, in one process).
-XDIST    := -n auto --dist loadfile
+# such as the browser test's server, in one process); at most 4 workers, whatever the affinity
+# mask says (a container may show more CPUs than its quota, and each worker holds 1-2 GB), and
+# a crashed worker (out of memory, say) replaced at most twice.
+XDIST    := -n auto --maxprocesses 4 --max-worker-restart 2 --dist loadfile
 test: setup
 	$(VENV)/bin/lint-imports
 	$(VPY) -m pytest -q -rs --durations=15 $(XDIST) $(PYTEST_ARGS)
