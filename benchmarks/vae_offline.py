@@ -511,6 +511,121 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
     return reports
 
 
+# ---------------------------------------------------------------------------------------- bound
+def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], updates: int,
+          report_every: int, sources: Sequence[str] | None, seed: int, threads: int,
+          out_dir: Path, name: str | None = None) -> list[dict[str, float]]:
+    """What bounds the read-out, measured with the goal as a training signal (a diagnostic, never
+    the method: the benchmark hides the goal from the agent).
+
+    kind "encoder": a fresh task encoder (the arm's architecture) and a linear head from its
+    posterior mean to the goal, trained on the fit episodes by the squared goal error (m^2) at
+    every t of the meta-episode (batches of vae.batch_meta_episodes, Adam at vae.lr). Its probe
+    report is the fit's (the same ridge read-out of the posterior mean): what this encoder's
+    belief can hold of the goal after that many updates, when the gradient asks for the goal.
+    kind "decoder": the reward decoder alone, given z = the standardised true goal (zero-padded
+    to the latent size) for every transition, trained by the squared reward error on the fit
+    episodes: its error on the held-out test-goal probes against the fit's `decode_own`, what a
+    belief that holds the goal would buy the ELBO's reward term.
+    Reports go to out_dir/bound-<kind>.csv / .json like fit's."""
+    from cfohlr.models.decoder import build_reward_decoder
+    from cfohlr.models.factory import build_modules
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    cfg, overrides = arm_config(arm, sets, "varibad")
+    data = Dataset.load(paths)
+    t = data.tensors
+    src = list(sources) if sources else [data.sources[0]]
+    fit_eps = data.select(data.source_mask(src) & (t["role"] == FIT) & (t["split"] == TRAIN))
+    probe = data.select(data.source_mask([data.sources[0]]) & (t["role"] == PROBE))
+    del data, t
+    obs_dim, act_dim = probe["prev_obs"].shape[-1], probe["actions"].shape[-1]
+    agent, _, _ = build_modules(cfg, obs_dim, act_dim, 384, 1)
+    dec = build_reward_decoder(cfg.model, cfg.vae, obs_dim, act_dim)
+    agent.reward_decoder = dec
+    goal_mu = fit_eps["goals"].float().mean(0)
+    goal_sd = fit_eps["goals"].float().std(0)
+    L = cfg.model.latent_dim
+
+    def oracle_z(goals: Tensor) -> Tensor:                                   # (n, 3) -> (n, L)
+        z = torch.zeros(len(goals), L)
+        z[:, :3] = (goals.float() - goal_mu) / goal_sd
+        return z
+
+    if kind == "encoder":
+        head = torch.nn.Linear(L, 3)
+        params = [*agent.encoder.parameters(), *head.parameters()]
+    elif kind == "decoder":
+        params = list(dec.parameters())
+    else:
+        raise SystemExit(f"unknown bound kind {kind!r}; choose encoder or decoder")
+    opt = torch.optim.Adam(params, lr=cfg.vae.lr)
+    gen = torch.Generator().manual_seed(seed)
+    n, batch = len(fit_eps["goals"]), cfg.vae.batch_meta_episodes
+    kw_of = (lambda e: {"next_obs": e}) if dec.next_state else (lambda e: {})
+
+    @torch.no_grad()
+    def heldout_decode() -> dict[str, float]:
+        seq = {k: probe[k].transpose(0, 1) for k in SEQ_KEYS}
+        test = probe["split"] == TEST
+        z = oracle_z(probe["goals"][test])
+        T = seq["prev_obs"].shape[0]
+        r_hat = dec.decode_pairs(z.unsqueeze(0), seq["prev_obs"][:, test], seq["actions"][:, test],
+                                 torch.arange(T).unsqueeze(0), **kw_of(seq["next_obs"][:, test]))
+        return {"oracle_decode_test": float((r_hat[0, ..., 0] - seq["rewards"][:, test]).pow(2).mean())}
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    label = name or f"bound-{kind}"
+    csv_path, json_path = out_dir / f"{label}.csv", out_dir / f"{label}.json"
+    settings = {"kind": kind, "arm": arm, "overrides": overrides, "fit_sources": src,
+                "fit_episodes": n, "seed": seed, "data": [str(p) for p in paths]}
+    reports: list[dict[str, float]] = []
+    losses: list[float] = []
+    t_train, fields = 0.0, None
+    for u in range(1, updates + 1):
+        t0 = time.perf_counter()
+        idx = torch.randint(0, n, (batch,), generator=gen)
+        seq = {k: fit_eps[k][idx].transpose(0, 1) for k in SEQ_KEYS}         # (T, b, ...)
+        goals = fit_eps["goals"][idx].float()
+        if kind == "encoder":
+            enc = agent.encoder
+            hs = enc.sequence(seq["next_obs"], seq["actions"], seq["rewards"].unsqueeze(-1),
+                              detach_every=cfg.vae.tbptt)
+            mean, _ = enc.moments(enc.posterior(hs[1:]))                      # (T, b, L)
+            loss = (head(mean) - goals).pow(2).sum(-1).mean()
+        else:
+            T = seq["prev_obs"].shape[0]
+            d = torch.randint(0, T, (1, cfg.vae.decode_timesteps), generator=gen)
+            r_hat = dec.decode_pairs(oracle_z(goals).unsqueeze(0), seq["prev_obs"],
+                                     seq["actions"], d, **kw_of(seq["next_obs"]))  # (1, D, b, 1)
+            loss = (r_hat[0, ..., 0] - seq["rewards"][d[0]]).pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.vae.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.vae.grad_clip)
+        opt.step()
+        t_train += time.perf_counter() - t0
+        losses.append(loss.item())
+        if u % report_every and u != updates:
+            continue
+        row: dict[str, float] = {"update": u, "train_s": round(t_train, 1),
+                                 "s_per_update": t_train / u, "train_loss": float(np.mean(losses))}
+        row |= probe_report(agent, probe) if kind == "encoder" else heldout_decode()
+        losses = []
+        reports.append(row)
+        if fields is None:
+            fields = list(row)
+            with open(csv_path, "w", newline="") as fh:
+                csv.DictWriter(fh, fields).writeheader()
+        with open(csv_path, "a", newline="") as fh:
+            csv.DictWriter(fh, fields).writerow(row)
+        json_path.write_text(json.dumps({"settings": settings, "reports": reports}, indent=1))
+        print(f"{label} u{u}: " + " ".join(f"{k} {v:.3f}" for k, v in row.items()
+                                            if k not in ("update",)), flush=True)
+    return reports
+
+
 # ---------------------------------------------------------------------------------------- table
 def _short(overrides: dict[str, Any]) -> str:
     """Overrides as "field=value" without the section names and the variant."""
@@ -579,11 +694,28 @@ def main(argv: Sequence[str] | None = None) -> None:
     f.add_argument("--mask-objects", action="store_true",
                    help="zero the object columns obs[4:11] and obs[22:29] (the puck, a key of "
                         "each train task) in everything the VAE sees")
+    b = sub.add_parser("bound", help="what bounds the read-out: encoder or decoder trained with the "
+                                     "true goal (a diagnostic)")
+    b.add_argument("data", nargs="+", help="collect files; the first one's probes are scored")
+    b.add_argument("--kind", required=True, choices=("encoder", "decoder"))
+    b.add_argument("--arm", default="today", help=f"named settings: {', '.join(ARMS)}")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    b.add_argument("--updates", type=int, default=400)
+    b.add_argument("--report-every", type=int, default=50)
+    b.add_argument("--sources", default=None, help="as fit's")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--threads", type=int, default=1)
+    b.add_argument("--name", default=None, help="report name (default: bound-KIND)")
+    b.add_argument("--out-dir", type=Path, default=ROOT / "runs" / "vae_offline")
     tb = sub.add_parser("table", help="markdown table of fit reports (their JSON files)")
     tb.add_argument("reports", nargs="+")
     args = ap.parse_args(argv)
     if args.cmd == "table":
         print(table(args.reports))
+    elif args.cmd == "bound":
+        bound(args.data, args.kind, args.arm, args.set, args.updates, args.report_every,
+              args.sources.split(",") if args.sources else None, args.seed, args.threads,
+              args.out_dir, args.name)
     elif args.cmd == "collect":
         collect(args.source, args.fit_per_goal, not args.no_probe, args.out, args.seed, args.n_envs)
     else:

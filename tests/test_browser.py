@@ -321,6 +321,8 @@ def test_three_successive_picks_each_stick(page: sync_api.Page, server: str, roo
     assert _segment(page, "x axis", "wall time").get_attribute("aria-checked") == "true"
     assert smoothing.locator("input[type=range]").input_value() == smooth
     # The legend sits under the chart (one row per few entries), not in a column beside it.
+    # (waited for: right after a reload the chart may not be in the page yet)
+    page.wait_for_function("() => document.querySelector('.js-plotly-plot')?.layout?.legend")
     assert page.evaluate("() => document.querySelector('.js-plotly-plot')"
                          ".layout.legend.orientation") == "h"
     _no_exception(page)
