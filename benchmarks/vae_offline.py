@@ -297,6 +297,21 @@ class Dataset:
             for key in ("prev_obs", "next_obs"):
                 self.tensors[key][..., lo:hi] = 0.0
 
+    def standardise(self, fit_mask: Tensor) -> dict[str, list[float]]:
+        """Standardise the observations (per column) and rewards in place by the mean and std of
+        the episodes where fit_mask holds (what the VAE then sees, as if its inputs went through
+        a fixed normalisation layer; constant columns are only centred) -> the statistics."""
+        obs = self.tensors["next_obs"][fit_mask].reshape(-1, self.tensors["next_obs"].shape[-1])
+        mu, sd = obs.mean(0), obs.std(0)
+        sd = torch.where(sd > 1e-6, sd, torch.ones_like(sd))
+        r = self.tensors["rewards"][fit_mask]
+        r_mu, r_sd = r.mean(), r.std().clamp_min(1e-6)
+        for key in ("prev_obs", "next_obs"):
+            self.tensors[key] = (self.tensors[key] - mu) / sd
+        self.tensors["rewards"] = (self.tensors["rewards"] - r_mu) / r_sd
+        return {"obs_mean": mu.tolist(), "obs_std": sd.tolist(), "reward_mean": float(r_mu),
+                "reward_std": float(r_sd)}
+
     @classmethod
     def load(cls, paths: Sequence[str | Path]) -> Dataset:
         """Concatenate collect files; each file's stem names its source."""
@@ -412,7 +427,8 @@ t = 1 (../shared/belief-audit.md), and reach's reward does not depend on it."""
 def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updates: int,
         report_every: int, sources: Sequence[str] | None, probe_source: str | None, seed: int,
         name: str | None, threads: int, out_dir: Path,
-        mask: Sequence[tuple[int, int]] = ()) -> list[dict[str, float]]:
+        mask: Sequence[tuple[int, int]] = (), standardise: bool = False
+        ) -> list[dict[str, float]]:
     """Train a fresh VAE on the data with the arm's settings; report every report_every
     updates (printed, appended to out_dir/<name>.csv, and out_dir/<name>.json). mask: observation
     column spans [lo, hi) zeroed in everything the VAE sees (e.g. OBJECT_COLUMNS). -> the
@@ -431,6 +447,9 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
     fit_mask = data.source_mask(src) & (t["role"] == FIT) & (t["split"] == TRAIN)
     if not bool(fit_mask.any()):
         raise SystemExit(f"no fit episodes of train goals in sources {src}")
+    if standardise:
+        data.standardise(fit_mask)
+        t = data.tensors
     probe_name = probe_source or data.sources[0]
     probe_mask = data.source_mask([probe_name]) & (t["role"] == PROBE)
     probe = data.select(probe_mask)
@@ -465,7 +484,7 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
                 "vae": to_dict(cfg)["vae"], "decoder_hidden": list(cfg.model.decoder_hidden),
                 "fit_sources": src, "probe_source": probe_name, "buffer": len(buffer),
                 "data": [str(p) for p in paths], "seed": seed, "threads": threads,
-                "masked_obs_columns": [list(m) for m in mask]}
+                "masked_obs_columns": [list(m) for m in mask], "standardised": standardise}
     print(f"{label}: {len(buffer)} meta-episodes in the buffer from {src}; probe {probe_name} "
           f"({int((probe['split'] == TRAIN).sum())} train / {int((probe['split'] == TEST).sum())} "
           f"test goals); overrides {settings['overrides']}", flush=True)
@@ -514,7 +533,8 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
 # ---------------------------------------------------------------------------------------- bound
 def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], updates: int,
           report_every: int, sources: Sequence[str] | None, seed: int, threads: int,
-          out_dir: Path, name: str | None = None) -> list[dict[str, float]]:
+          out_dir: Path, name: str | None = None, standardise: bool = False
+          ) -> list[dict[str, float]]:
     """What bounds the read-out, measured with the goal as a training signal (a diagnostic, never
     the method: the benchmark hides the goal from the agent).
 
@@ -537,7 +557,11 @@ def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], update
     data = Dataset.load(paths)
     t = data.tensors
     src = list(sources) if sources else [data.sources[0]]
-    fit_eps = data.select(data.source_mask(src) & (t["role"] == FIT) & (t["split"] == TRAIN))
+    fit_mask = data.source_mask(src) & (t["role"] == FIT) & (t["split"] == TRAIN)
+    if standardise:
+        data.standardise(fit_mask)
+        t = data.tensors
+    fit_eps = data.select(fit_mask)
     probe = data.select(data.source_mask([data.sources[0]]) & (t["role"] == PROBE))
     del data, t
     obs_dim, act_dim = probe["prev_obs"].shape[-1], probe["actions"].shape[-1]
@@ -579,6 +603,7 @@ def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], update
     label = name or f"bound-{kind}"
     csv_path, json_path = out_dir / f"{label}.csv", out_dir / f"{label}.json"
     settings = {"kind": kind, "arm": arm, "overrides": overrides, "fit_sources": src,
+                "standardised": standardise,
                 "fit_episodes": n, "seed": seed, "data": [str(p) for p in paths]}
     reports: list[dict[str, float]] = []
     losses: list[float] = []
@@ -706,6 +731,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--threads", type=int, default=1)
     b.add_argument("--name", default=None, help="report name (default: bound-KIND)")
+    for sp in (f, b):
+        sp.add_argument("--standardise", action="store_true",
+                        help="standardise observations (per column) and rewards by the fit "
+                             "episodes' mean and std in everything the VAE sees")
     b.add_argument("--out-dir", type=Path, default=ROOT / "runs" / "vae_offline")
     tb = sub.add_parser("table", help="markdown table of fit reports (their JSON files)")
     tb.add_argument("reports", nargs="+")
@@ -715,13 +744,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     elif args.cmd == "bound":
         bound(args.data, args.kind, args.arm, args.set, args.updates, args.report_every,
               args.sources.split(",") if args.sources else None, args.seed, args.threads,
-              args.out_dir, args.name)
+              args.out_dir, args.name, args.standardise)
     elif args.cmd == "collect":
         collect(args.source, args.fit_per_goal, not args.no_probe, args.out, args.seed, args.n_envs)
     else:
         fit(args.data, args.arm, args.set, args.variant, args.updates, args.report_every,
             args.sources.split(",") if args.sources else None, args.probe_source, args.seed,
-            args.name, args.threads, args.out_dir, OBJECT_COLUMNS if args.mask_objects else ())
+            args.name, args.threads, args.out_dir, OBJECT_COLUMNS if args.mask_objects else (),
+            args.standardise)
 
 
 if __name__ == "__main__":
