@@ -25,8 +25,9 @@ of every train goal (the VAE's data) and, with `--probe` (default on), one meta-
 train goal and every test goal (the read-out's data; mean actions for a checkpoint). Goals are
 Meta-World's `_target_pos` of each task (metres); test goals are never fitted on.
 
-fit: the VAE alone (encoder, prior, decoders of a fresh `varibad`-variant agent of the ml1 preset,
-the project's `vae_update` on a `VAEBuffer`). `--arm` picks a named set of VAE settings (ARMS);
+fit: the VAE alone (encoder, prior, decoders of a fresh `varibad`-variant agent of the ml1
+preset as the shipped checkpoints were trained, `shipped_ml1`; the project's `vae_update` on a
+`VAEBuffer`). `--arm` picks a named set of VAE settings (ARMS);
 `--set section.field=value` overrides any config field on top. `--sources` picks which files'
 fit episodes the buffer holds (the trajectory-diversity option); the buffer holds
 `vae.buffer_meta_episodes` of them (a fixed random subset, drawn once). `--mask-objects` zeroes the
@@ -221,7 +222,7 @@ def load_data(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]]:
 
 # ---------------------------------------------------------------------------------------- arms
 ARMS: dict[str, dict[str, Any]] = {
-    # Today's ml1 preset as shipped.
+    # The ml1 preset as the shipped checkpoints were trained (shipped_ml1).
     "today": {},
     # SDVT's ML10 config (config/ml10/args_ml10_SDVT.py) on the VAE side, for the Gaussian
     # latent ML1 has (one train class): means over ELBO timesteps, decodes and trajectories,
@@ -263,11 +264,12 @@ ARMS: dict[str, dict[str, Any]] = {
     "next-state": {"vae.decoder_next_state": True},
     "tbptt-50": {"vae.tbptt": 50},
 }
-"""Named sets of config overrides ("section.field": value) for `fit --arm`, on the ml1 preset."""
+"""Named sets of config overrides ("section.field": value) for `fit --arm`, on shipped_ml1 (the
+ml1 preset as the shipped checkpoints were trained)."""
 
 
 def arm_config(arm: str, sets: Sequence[str], variant: str) -> tuple[Config, dict[str, Any]]:
-    """The ml1 preset with `variant`, the arm's overrides and then `sets` ("key=value")
+    """shipped_ml1() with `variant`, the arm's overrides and then `sets` ("key=value")
     -> (config, every override applied)."""
     if arm not in ARMS:
         raise SystemExit(f"unknown arm {arm!r}; choose one of {', '.join(ARMS)}")
@@ -277,7 +279,19 @@ def arm_config(arm: str, sets: Sequence[str], variant: str) -> tuple[Config, dic
         if not sep:
             raise SystemExit(f"--set needs key=value, got {item!r}")
         overrides[key.strip()] = value.strip()
-    return with_fields(preset("ml1"), overrides), overrides
+    return with_fields(shipped_ml1(), overrides), overrides
+
+
+def shipped_ml1() -> Config:
+    """The ml1 preset as the shipped ML1 checkpoints were trained (VAEConfig's defaults, 4 VAE
+    updates per iteration, decoders 64-32): the arms' base. The preset itself now holds the
+    references' settings (the "sdvt" / "sdvt-varibad" arms)."""
+    from cfohlr.config import ModelConfig, VAEConfig
+
+    cfg = preset("ml1")
+    return dataclasses.replace(cfg, vae=dataclasses.replace(VAEConfig(), updates_per_iter=4),
+                               model=dataclasses.replace(
+                                   cfg.model, decoder_hidden=ModelConfig().decoder_hidden))
 
 
 # ------------------------------------------------------------------------------------ fit
@@ -656,7 +670,7 @@ def _short(overrides: dict[str, Any]) -> str:
     """Overrides as "field=value" without the section names and the variant."""
     items = [f"{k.split('.')[-1]}={','.join(map(str, v)) if isinstance(v, list) else v}"
              for k, v in overrides.items() if k != "variant"]
-    return " ".join(items) or "(ml1 preset)"
+    return " ".join(items) or "(ml1 as shipped)"
 
 
 def table(paths: Sequence[str | Path]) -> str:

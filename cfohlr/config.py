@@ -230,11 +230,14 @@ class VAEConfig:
     False = [z, e_s(s_t), e_a(a_t)] (ours, the shipped checkpoints). It changes the reward
     decoder's first layer, so it must be known when the agent is built
     (cfohlr.models.decoder.build_reward_decoder)."""
-    decoder_dropout: float = 0.0
+    decoder_dropout: float | None = 0.0
     """Dropout probability on the decoders' non-latent inputs (the embeddings of s_t, a_t and,
     with decoder_next_state, s_{t+1}), drawn independently for every decoded (latent,
     transition) pair while training; off in eval mode (SDVT: dropout_rate 0.7; VariBAD and
-    SDVT's VariBAD config: 0; ours: 0, the shipped checkpoints)."""
+    SDVT's VariBAD config: 0; the shipped checkpoints: 0). None = the reference config of the
+    variant (`Config.decoder_dropout_rate`): 0.7 for the mixture variants (SDVT's
+    args_ml10_SDVT.py), 0 for varibad (SDVT's args_ml10_VariBAD.py); the ml1 / ml10 / ml45
+    presets."""
 
 
 @dataclass(frozen=True)
@@ -299,6 +302,14 @@ class Config:
         return self.use_c2f
 
     @property
+    def decoder_dropout_rate(self) -> float:
+        """vae.decoder_dropout, with None resolved to the variant's reference config: SDVT's 0.7
+        for the mixture variants, 0 for varibad (SDVT's VariBAD config has no dropout)."""
+        if self.vae.decoder_dropout is not None:
+            return self.vae.decoder_dropout
+        return SDVT_DECODER_DROPOUT if self.use_mixture else 0.0
+
+    @property
     def steps_per_iter(self) -> int:
         """Env steps collected per training iteration (n_envs meta-episodes)."""
         return self.env.n_envs * self.env.meta_episode_len
@@ -314,6 +325,25 @@ def _replace(cfg, **changes):
     return dataclasses.replace(cfg, **changes)
 
 
+SDVT_DECODER_DROPOUT = 0.7
+"""SDVT's dropout_rate on the decoders' state and action embeddings (args_ml10_SDVT.py)."""
+
+
+def _reference_vae(vae: VAEConfig, env_steps_per_iter: int) -> VAEConfig:
+    """The VAE settings of the configs the paper's comparison ran (issue 32; docs/method.md,
+    "The references' VAE settings"): SDVT's args_ml10_SDVT.py for the mixture variants and its
+    args_ml10_VariBAD.py for varibad, which differ only in the decoders' dropout
+    (decoder_dropout None: the variant's). Means over ELBO timesteps, decodes and trajectories;
+    reward x10, state x1000, KL x1; lr 1e-3; gradient clip 1.0; TBPTT 50; 1,000 trajectories in
+    the buffer, batches of 10; 100 x 100 ELBO terms x decodes; s_{t+1} in the reward decoder;
+    10 VAE updates per 50,000 env steps (at least one per iteration)."""
+    return _replace(vae, reduction="sdvt", reward_loss_coef=10.0, state_loss_coef=1000.0,
+                    kl_weight=1.0, lr=1e-3, grad_clip=1.0, tbptt=50, buffer_meta_episodes=1000,
+                    batch_meta_episodes=10, elbo_timesteps=100, decode_timesteps=100,
+                    decoder_next_state=True, decoder_dropout=None,
+                    updates_per_iter=max(1, round(10 * env_steps_per_iter / 50_000)))
+
+
 def _presets() -> dict[str, Config]:
     base = Config()
     smoke = Config(
@@ -325,22 +355,27 @@ def _presets() -> dict[str, Config]:
         ppo=_replace(base.ppo, minibatches=2, epochs=2),
         train=TrainConfig(total_env_steps=4 * 80 * 4, checkpoint_every=2),
     )
+    # The benchmark presets take the VAE of the references' configs (_reference_vae, decoders
+    # 64-64-32); the shipped checkpoints were trained before, with VAEConfig's defaults (their
+    # config.json says so).
+    ref_model = _replace(base.model, decoder_hidden=(64, 64, 32))
     ml1 = Config(
-        # One class in 1.5M steps (ours): 5 envs make 300 PPO iterations instead of 150, clip 0.2
-        # lets each move further, and 4 VAE updates per 5k steps keep the VAE schedule's ratio
-        # (docs/method.md); ML10 keeps SDVT's. One class has one instruction, so the gate is a
-        # constant mix with no classes to tell apart: eq. 4 as printed (s = 1), as the ML1 results
-        # were measured.
+        # One class in 1.5M steps (ours): 5 envs make 300 PPO iterations instead of 150, and clip
+        # 0.2 lets each move further (docs/method.md). One class has one instruction, so the gate
+        # is a constant mix with no classes to tell apart: eq. 4 as printed (s = 1), as the ML1
+        # results were measured.
         env=EnvConfig(benchmark="ml1", ml1_class="reach-v3", n_envs=5, instances_per_category=5),
-        model=_replace(base.model, gate_logit_scale=1.0),
+        model=_replace(ref_model, gate_logit_scale=1.0),
         ppo=_replace(base.ppo, minibatches=8, clip=0.2),
-        vae=_replace(base.vae, updates_per_iter=4),
+        vae=_reference_vae(base.vae, 5 * 1000),
         train=TrainConfig(total_env_steps=1_500_000),
     )
-    ml10 = Config(train=TrainConfig(total_env_steps=20_000_000))
+    ml10 = Config(model=ref_model, vae=_reference_vae(base.vae, base.env.n_envs * 1000),
+                  train=TrainConfig(total_env_steps=20_000_000))
     ml45 = Config(
         env=EnvConfig(benchmark="ml45", n_envs=15, instances_per_category=1),
-        model=_replace(base.model, latent_dim=10),  # SDVT ML45: latent 10
+        model=_replace(ref_model, latent_dim=10),  # SDVT ML45: latent 10
+        vae=_reference_vae(base.vae, 15 * 1000),
         train=TrainConfig(total_env_steps=50_000_000),
     )
     return {"smoke": smoke, "ml1": ml1, "ml10": ml10, "ml45": ml45}
@@ -450,9 +485,15 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
 def _parse_value(text: str, hint: Any) -> Any:
     """A command-line value for a config field of annotation `hint` (bool, int, float, str,
     Literal, tuple of ints written "64,64,32")."""
+    import types
     import typing
 
     origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        if text.lower() == "none":
+            return None
+        (inner,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _parse_value(text, inner)
     if hint is bool:
         if text.lower() not in ("true", "false", "1", "0"):
             raise SystemExit(f"expected true or false, got {text!r}")

@@ -18,7 +18,16 @@ from cfohlr.algo.vae_update import (
     vae_loss,
     vae_update,
 )
-from cfohlr.config import Config, ConfigError, VAEConfig, from_dict, preset, to_dict, validate
+from cfohlr.config import (
+    Config,
+    ConfigError,
+    VAEConfig,
+    from_dict,
+    preset,
+    to_dict,
+    validate,
+    with_fields,
+)
 from cfohlr.models import Agent
 from cfohlr.models.decoder import TransitionDecoder, build_reward_decoder
 from cfohlr.models.task_encoder import TaskEncoder
@@ -62,11 +71,36 @@ def make_batch(t: int = 12, b: int = 4, seed: int = 1) -> VAEBatch:
 # ---------------------------------------------------------------- defaults and old checkpoints
 
 
-def test_defaults_are_todays_behaviour() -> None:
+def test_defaults_are_the_shipped_checkpoints_behaviour() -> None:
     vae = VAEConfig()
     assert {k: getattr(vae, k) for k in NEW_FIELDS} == NEW_FIELDS
-    for name in ("ml1", "ml10", "ml45", "smoke"):
-        assert {k: getattr(preset(name).vae, k) for k in NEW_FIELDS} == NEW_FIELDS
+    assert {k: getattr(preset("smoke").vae, k) for k in NEW_FIELDS} == NEW_FIELDS
+
+
+# SDVT's args_ml10_SDVT.py / args_ml10_VariBAD.py on the VAE side (docs/method.md).
+REFERENCE = {"reduction": "sdvt", "reward_loss_coef": 10.0, "state_loss_coef": 1000.0,
+             "kl_weight": 1.0, "lr": 1e-3, "grad_clip": 1.0, "tbptt": 50,
+             "buffer_meta_episodes": 1000, "batch_meta_episodes": 10, "elbo_timesteps": 100,
+             "decode_timesteps": 100, "decoder_next_state": True, "decoder_dropout": None}
+
+
+@pytest.mark.parametrize("name,env_steps_per_iter,updates", [("ml1", 5_000, 1), ("ml10", 10_000, 2),
+                                                             ("ml45", 15_000, 3)])
+def test_benchmark_presets_hold_the_references_vae(name: str, env_steps_per_iter: int,
+                                                   updates: int) -> None:
+    cfg = preset(name)
+    assert {k: getattr(cfg.vae, k) for k in REFERENCE} == REFERENCE
+    assert cfg.model.decoder_hidden == (64, 64, 32)
+    assert cfg.steps_per_iter == env_steps_per_iter
+    assert cfg.vae.updates_per_iter == updates  # SDVT: 10 VAE updates per 50,000 env steps
+    # The dropout is the variant's: SDVT's 0.7 for the mixture variants, none for varibad.
+    for variant in ("cfohlr", "no_c2f", "no_hlc", "gmvae"):
+        assert dataclasses.replace(cfg, variant=variant).decoder_dropout_rate == 0.7
+    assert dataclasses.replace(cfg, variant="varibad").decoder_dropout_rate == 0.0
+    # An explicit value wins, and "none" on the command line asks for the variant's.
+    explicit = with_fields(cfg, {"vae.decoder_dropout": "0.2", "variant": "varibad"})
+    assert explicit.decoder_dropout_rate == 0.2
+    assert with_fields(explicit, {"vae.decoder_dropout": "none"}).vae.decoder_dropout is None
 
 
 def test_a_config_json_without_the_new_fields_loads_with_todays_behaviour() -> None:

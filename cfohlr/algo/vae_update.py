@@ -93,7 +93,7 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     z = enc.sample(post)                                                         # (M, B, L)
     n_dec = min(vae_cfg.decode_timesteps, n_steps)
     d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
-    drop = vae_cfg.decoder_dropout
+    drop = cfg.decoder_dropout_rate  # None in the presets: the variant's reference
     r_hat = agent.reward_decoder.decode_pairs(
         z, batch.prev_obs, batch.actions, d_idx, dropout=drop,
         next_obs=batch.next_obs if agent.reward_decoder.next_state else None)
