@@ -39,13 +39,14 @@ $(STAMP): pyproject.toml
 # mask says (a container may show more CPUs than its quota, and each worker holds 1-2 GB), and
 # a crashed worker (out of memory, say) replaced at most twice.
 XDIST    := -n auto --maxprocesses 4 --max-worker-restart 2 --dist loadfile
+# PYTHONUNBUFFERED: the progress reaches a CI log as it happens, even if the run is cut.
 test: setup
 	$(VENV)/bin/lint-imports
-	$(VPY) -m pytest -q -rs --durations=15 $(XDIST) $(PYTEST_ARGS)
+	PYTHONUNBUFFERED=1 $(VPY) -m pytest -q -rs --durations=15 $(XDIST) $(PYTEST_ARGS)
 
 test-all: setup
 	$(VENV)/bin/lint-imports
-	$(VPY) -m pytest -q -rs --durations=15 $(XDIST) -m '' $(PYTEST_ARGS)
+	PYTHONUNBUFFERED=1 $(VPY) -m pytest -q -rs --durations=15 $(XDIST) -m '' $(PYTEST_ARGS)
 
 workbench: setup
 	$(VENV)/bin/streamlit run workbench/app.py --server.address $(HOST) --server.port $(PORT) \
