@@ -397,6 +397,14 @@ _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
 }
 
 
+# Research levers of cfohlr/experimental/ deleted after they were measured (docs/notebook/README.md),
+# with their settings that meant "off": a run that had one off loads; one that had it on cannot be
+# rebuilt by this version.
+_REMOVED_LEVERS: dict[str, dict[str, Any]] = {
+    "vae_input_norm": {"enabled": False},
+}
+
+
 def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
     """A config.json of an older checkpoint in today's layout: the options it predates set to
     what it used, experimental options moved under "experimental". Raises CheckpointError for a
@@ -416,6 +424,13 @@ def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
         if isinstance(part, dict) and name not in part:
             part[name] = value
     experimental = data.setdefault("experimental", {})
+    for lever_name, off in _REMOVED_LEVERS.items():
+        settings = experimental.pop(lever_name, None) if isinstance(experimental, dict) else None
+        if isinstance(settings, dict) and any(settings.get(k, v) != v for k, v in off.items()):
+            raise CheckpointError(f"this checkpoint was trained with the research lever "
+                                  f"experimental.{lever_name} ({settings}), deleted after it was "
+                                  "measured (docs/notebook/README.md); load it with cfohlr before "
+                                  "that change (git log)")
     for lever in LEVERS:
         for old, new in lever.LEGACY.items():
             section, name = old.split(".")

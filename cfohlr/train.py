@@ -356,8 +356,6 @@ class Trainer:
         task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks])
                      if self.agent.task_decoder is not None else None)
         s = batch.storage
-        if self.agent.vae_input_norm is not None:  # experimental.vae_input_norm: once, frozen
-            self.agent.vae_input_norm.fit_once(s.next_obs, s.rewards)
         self.vae_buffer.add(s.prev_obs, s.env_actions, s.rewards, s.next_obs, s.rollout_done,
                             category, task_id, task_goal)
         return vae_update(self.agent, self.vae_opt, self.vae_buffer, self.cfg,

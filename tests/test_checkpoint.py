@@ -74,6 +74,20 @@ def _rewrite_config(folder, edit) -> None:
     (folder / "config.json").write_text(json.dumps(data))
 
 
+def test_a_deleted_lever_loads_when_it_was_off_and_is_refused_when_it_was_on(tmp_path):
+    """experimental.vae_input_norm was deleted after its run (docs/notebook/README.md): runs
+    written while it existed name it; off, they load; on, a one-line error says why."""
+    cfg, meta, agent, obs_rms, scaler = make("varibad")
+    ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
+    _rewrite_config(tmp_path / "ck", lambda d: d["experimental"].update(
+        vae_input_norm={"enabled": False}))
+    assert ckpt_io.load(tmp_path / "ck").cfg.variant == "varibad"
+    _rewrite_config(tmp_path / "ck", lambda d: d["experimental"].update(
+        vae_input_norm={"enabled": True}))
+    with pytest.raises(ckpt_io.CheckpointError, match="experimental.vae_input_norm"):
+        ckpt_io.load(tmp_path / "ck")
+
+
 def test_checkpoint_from_before_the_redesign_loads(tmp_path):
     """A config.json of the old layout (no ppo.norm_belief; the levers in their old sections,
     the deleted ones off; tensor names before the task decoder moved) loads as it was trained."""

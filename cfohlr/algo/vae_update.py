@@ -77,11 +77,6 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     metrics of floats).
     """
     vae_cfg, use_hlc = cfg.vae, cfg.use_hlc
-    norm = agent.vae_input_norm
-    if norm is not None:  # experimental.vae_input_norm: everything below sees standardised data
-        batch = dataclasses.replace(batch, prev_obs=norm.obs(batch.prev_obs),
-                                    next_obs=norm.obs(batch.next_obs),
-                                    rewards=norm.reward(batch.rewards))
     n_steps = batch.actions.shape[0]
     device = batch.actions.device
     enc = agent.encoder

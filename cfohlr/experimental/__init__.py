@@ -20,9 +20,9 @@ import dataclasses
 from types import ModuleType
 from typing import Any
 
-from cfohlr.experimental import encoder_freeze, oracle, task_decoder, vae_input_norm
+from cfohlr.experimental import encoder_freeze, oracle, task_decoder
 
-LEVERS: tuple[ModuleType, ...] = (oracle, task_decoder, encoder_freeze, vae_input_norm)
+LEVERS: tuple[ModuleType, ...] = (oracle, task_decoder, encoder_freeze)
 """Every lever module, in the order cards and labels list them."""
 
 ExperimentalConfig = dataclasses.make_dataclass(

@@ -5,8 +5,7 @@ Shapes: B envs / meta-episodes, T steps of a meta-episode, F = latent_feat_dim, 
 embedding width, K = n_experts. `obs` given to act / evaluate_actions / value is normalised by the
 trainer; `feat` is the raw belief, which the agent normalises itself (`belief_rms`, when
 cfg.ppo.norm_belief) so that every caller of act sees the same policy. The encoder and decoders
-see raw observations and rewards (standardised ones with the experimental vae_input_norm, which
-encoder_step, encode_sequence and the VAE update apply).
+see raw observations and rewards.
 
 Policy: a Gaussian with state-independent learned log-std. Its mean is tanh-squashed into
 [-1, 1]; samples are not squashed (the trainer clips them before the env and keeps the unclipped
@@ -21,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from cfohlr.config import Config
-from cfohlr.experimental import task_decoder, vae_input_norm
+from cfohlr.experimental import task_decoder
 from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, build_reward_decoder
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
@@ -93,9 +92,6 @@ class Agent(nn.Module):
         self.task_decoder = task_decoder.build(
             cfg.experimental.task_decoder,
             lambda: MLP(m.latent_dim, m.decoder_hidden, task_decoder.GOAL_DIM, activation="relu"))
-        # Another (cfohlr.experimental.vae_input_norm): buffers only; None when off, when the
-        # encoder and decoders see raw observations and rewards.
-        self.vae_input_norm = vae_input_norm.build(cfg.experimental.vae_input_norm, obs_dim)
 
     # ------------------------------------------------------------------ belief
     @property
@@ -128,8 +124,6 @@ class Agent(nn.Module):
         """Belief after one transition. next_obs (B, obs_dim) raw, action (B, act_dim) as sent to
         the env, reward (B, 1) raw, hidden (B, H) -> (feat (B, F), hidden (B, H)). Never reset
         hidden at a rollout boundary; only at the start of a meta-episode (use prior)."""
-        if self.vae_input_norm is not None:
-            next_obs, reward = self.vae_input_norm.obs(next_obs), self.vae_input_norm.reward(reward)
         hidden = self.encoder.step(next_obs, action, reward, hidden)
         return self._features(hidden), hidden
 
@@ -139,8 +133,6 @@ class Agent(nn.Module):
         (T, B, act_dim), rewards (T, B, 1); hidden (B, H) or None (start of a meta-episode)
         -> (feat (T + 1, B, F), hiddens (T + 1, B, H)); row 0 is the belief before the first
         transition. feat[..., :latent_dim] is the posterior mean of z."""
-        if self.vae_input_norm is not None:
-            next_obs, rewards = self.vae_input_norm.obs(next_obs), self.vae_input_norm.reward(rewards)
         hs = self.encoder.sequence(next_obs, actions, rewards, hidden)
         return self._features(hs), hs
 
@@ -222,7 +214,7 @@ class Agent(nn.Module):
         takes each side when that side's update is over (train.overlap_vae)."""
         for (name, mine), theirs in zip(self.state_dict().items(), other.state_dict().values(),
                                         strict=True):
-            if (name.split(".")[0] in (*_VAE_PARTS, "vae_input_norm")) == vae:
+            if (name.split(".")[0] in _VAE_PARTS) == vae:
                 mine.copy_(theirs)
 
     def parameter_counts(self) -> dict[str, int]:
