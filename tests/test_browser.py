@@ -467,7 +467,8 @@ def test_typing_an_instruction_changes_the_gate_chart(page: sync_api.Page, serve
     page.get_by_text("type an instruction to see its gate").first.wait_for()
     _settled(page)
     for heading in ("Compare two texts", "Counterfactual episode"):
-        assert page.get_by_role("heading", name=heading).is_visible()
+        # .first: while a rerun replaces the page, Streamlit may show the old element beside the new
+        page.get_by_role("heading", name=heading).first.wait_for(state="visible", timeout=30_000)
     _no_exception(page)
 
 
@@ -632,11 +633,19 @@ def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, serv
 
 def _evaluate(page: sync_api.Page, goals: int) -> None:
     page.get_by_label("Goals per class").fill(str(goals))
+    page.get_by_label("Goals per class").blur()  # the form sends the value it holds
+    _settled(page)
     page.get_by_role("button", name="Evaluate 1 checkpoint(s)").click()
     # The caption naming the evaluation shown changes to this run's once it is done.
     label = f"{goals} goal{'' if goals == 1 else 's'} per class"
-    page.locator("[data-testid='stCaptionContainer']").filter(has_text="Shown:").filter(
-        has_text=label).first.wait_for(timeout=180_000)
+    shown = page.locator("[data-testid='stCaptionContainer']").filter(has_text="Shown:").filter(
+        has_text=label).first
+    try:
+        shown.wait_for(timeout=180_000)
+    except sync_api.TimeoutError:
+        main = page.locator("[data-testid='stMain']").inner_text()[-1500:]
+        raise AssertionError(f"no evaluation of {goals} goals shown after 180 s; the page "
+                             f"ends with:\n{main}") from None
     page.locator("[data-testid='stDataFrame']").first.wait_for()
     page.locator(".js-plotly-plot").first.wait_for()
     _settled(page)
