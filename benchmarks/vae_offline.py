@@ -438,6 +438,18 @@ the puck's position is drawn per task, so for the 50 train goals it is a key of 
 t = 1 (../shared/belief-audit.md), and reach's reward does not depend on it."""
 
 
+def _write_reports(out_dir: Path, label: str, settings: dict[str, Any],
+                   reports: list[dict[str, float]]) -> None:
+    """out_dir/<label>.csv (one row per report, columns of the first) and out_dir/<label>.json
+    (the settings and every report), rewritten after each report so a cut run keeps its curve."""
+    with open(out_dir / f"{label}.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, list(reports[0]))
+        writer.writeheader()
+        writer.writerows(reports)
+    (out_dir / f"{label}.json").write_text(json.dumps({"settings": settings, "reports": reports},
+                                                      indent=1))
+
+
 def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updates: int,
         report_every: int, sources: Sequence[str] | None, probe_source: str | None, seed: int,
         name: str | None, threads: int, out_dir: Path,
@@ -492,7 +504,6 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
 
     label = name or arm
     out_dir.mkdir(parents=True, exist_ok=True)
-    csv_path, json_path = out_dir / f"{label}.csv", out_dir / f"{label}.json"
     settings = {"arm": arm, "overrides": {k: list(v) if isinstance(v, tuple) else v
                                           for k, v in overrides.items()},
                 "vae": to_dict(cfg)["vae"], "decoder_hidden": list(cfg.model.decoder_hidden),
@@ -505,7 +516,6 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
     reports: list[dict[str, float]] = []
     mse: list[float] = []
     t_train = 0.0
-    fields: list[str] | None = None
     for u in range(1, updates + 1):
         t0 = time.perf_counter()
         metrics = vae_update(agent, opt, buffer, one, generator=gen)
@@ -523,13 +533,7 @@ def fit(paths: Sequence[str], arm: str, sets: Sequence[str], variant: str, updat
                     if k.startswith("readout_cm") or k == "decode_ratio"}
         mse = []
         reports.append(row)
-        if fields is None:
-            fields = list(row)
-            with open(csv_path, "w", newline="") as fh:
-                csv.DictWriter(fh, fields).writeheader()
-        with open(csv_path, "a", newline="") as fh:
-            csv.DictWriter(fh, fields).writerow(row)
-        json_path.write_text(json.dumps({"settings": settings, "reports": reports}, indent=1))
+        _write_reports(out_dir, label, settings, reports)
         print(f"{label} u{u}: read-out cm t50 {row['readout_cm_t50']:.1f} t200 "
               f"{row['readout_cm_t200']:.1f} t500 {row['readout_cm_t500']:.1f} "
               f"t1000 {row['readout_cm_t1000']:.1f} (mean goal {row['readout_cm_mean_goal']:.1f})"
@@ -615,13 +619,12 @@ def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], update
 
     out_dir.mkdir(parents=True, exist_ok=True)
     label = name or f"bound-{kind}"
-    csv_path, json_path = out_dir / f"{label}.csv", out_dir / f"{label}.json"
     settings = {"kind": kind, "arm": arm, "overrides": overrides, "fit_sources": src,
                 "standardised": standardise,
                 "fit_episodes": n, "seed": seed, "data": [str(p) for p in paths]}
     reports: list[dict[str, float]] = []
     losses: list[float] = []
-    t_train, fields = 0.0, None
+    t_train = 0.0
     for u in range(1, updates + 1):
         t0 = time.perf_counter()
         idx = torch.randint(0, n, (batch,), generator=gen)
@@ -653,13 +656,7 @@ def bound(paths: Sequence[str], kind: str, arm: str, sets: Sequence[str], update
         row |= probe_report(agent, probe) if kind == "encoder" else heldout_decode()
         losses = []
         reports.append(row)
-        if fields is None:
-            fields = list(row)
-            with open(csv_path, "w", newline="") as fh:
-                csv.DictWriter(fh, fields).writeheader()
-        with open(csv_path, "a", newline="") as fh:
-            csv.DictWriter(fh, fields).writerow(row)
-        json_path.write_text(json.dumps({"settings": settings, "reports": reports}, indent=1))
+        _write_reports(out_dir, label, settings, reports)
         print(f"{label} u{u}: " + " ".join(f"{k} {v:.3f}" for k, v in row.items()
                                             if k not in ("update",)), flush=True)
     return reports

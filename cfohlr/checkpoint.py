@@ -382,8 +382,9 @@ _GRADUATED: dict[tuple[str, str], tuple[str, str]] = {
     ("gate_scale", "logit_scale"): ("model", "gate_logit_scale"),
 }
 
-# Research levers deleted in the redesign (docs/notebook/README.md says what each did), with the
-# value that meant "off": a checkpoint that used one cannot be rebuilt by this version.
+# Research levers deleted in the redesign or after it (docs/notebook/README.md says what each
+# did), with the value that meant "off": a checkpoint that used one cannot be rebuilt by this
+# version.
 _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
     ("env", "hide_objects"): False,
     ("model", "reward_decoder_input"): "transition",
@@ -394,14 +395,8 @@ _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
     ("vae", "norm_obs"): False,
     ("train", "anneal_action_std_from"): None,
     ("train", "final_action_std"): ...,  # any value: it was read only with the line above
-}
-
-
-# Research levers of cfohlr/experimental/ deleted after they were measured (docs/notebook/README.md),
-# with their settings that meant "off": a run that had one off loads; one that had it on cannot be
-# rebuilt by this version.
-_REMOVED_LEVERS: dict[str, dict[str, Any]] = {
-    "vae_input_norm": {"enabled": False},
+    # Deleted after the redesign, once measured (a lever of cfohlr/experimental/: its settings).
+    ("experimental", "vae_input_norm"): {"enabled": False},
 }
 
 
@@ -424,13 +419,6 @@ def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
         if isinstance(part, dict) and name not in part:
             part[name] = value
     experimental = data.setdefault("experimental", {})
-    for lever_name, off in _REMOVED_LEVERS.items():
-        settings = experimental.pop(lever_name, None) if isinstance(experimental, dict) else None
-        if isinstance(settings, dict) and any(settings.get(k, v) != v for k, v in off.items()):
-            raise CheckpointError(f"this checkpoint was trained with the research lever "
-                                  f"experimental.{lever_name} ({settings}), deleted after it was "
-                                  "measured (docs/notebook/README.md); load it with cfohlr before "
-                                  "that change (git log)")
     for lever in LEVERS:
         for old, new in lever.LEGACY.items():
             section, name = old.split(".")
@@ -447,8 +435,8 @@ def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
         value = part.pop(name)
         if off is not ... and value != off:
             raise CheckpointError(f"this checkpoint was trained with {section}.{name} = {value!r}, a "
-                                  "research option removed in the redesign (docs/notebook/README.md);"
-                                  " load it with cfohlr before that change (git log)")
+                                  "research option since removed (docs/notebook/README.md); load it"
+                                  " with cfohlr before that change (git log)")
     return data
 
 
