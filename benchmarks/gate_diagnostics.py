@@ -100,7 +100,7 @@ def main() -> None:
             centre = outs.mean(0)
             spread = ((outs - centre).norm(dim=-1).mean(0) / centre.norm(dim=-1).clamp_min(1e-8))
         alpha = agent.gate(rows).detach().requires_grad_(True)
-        seen = agent._policy_feat(feat)
+        seen = agent.policy_feat(feat)
         action = torch.tanh(agent.hypernet(seen, mixture_of_experts(alpha, outs)))
         jac = torch.stack([torch.autograd.grad(action[:, k].sum(), alpha, retain_graph=True)[0]
                            for k in range(action.shape[-1])], 1)                       # (N, A, K)

@@ -79,6 +79,7 @@ def sensitivity(ck: ckpt_io.Checkpoint, obs: np.ndarray, feat: np.ndarray,
     # act() detaches the belief (no policy gradient into the encoder), so differentiate the
     # action mean it computes, on the belief as the policy sees it.
     seen = f if agent.belief_rms is None else agent.belief_rms.normalize(f)
+    seen = seen if agent.belief_embed is None else agent.belief_embed(seen)
     action = agent._action_mean(o, seen, i, torch.cat([o, seen], dim=-1))
     jf, jo = [], []
     for k in range(action.shape[-1]):
@@ -100,6 +101,8 @@ def main() -> None:
             raise SystemExit(f"{path} was not trained on an ML1 benchmark")
         obs, feat, instr, success = record(ck, args.goals)
         H, L = ck.cfg.env.horizon, ck.agent.latent_dim
+        # The normalised belief before any embedding (the embedding's parts do not split by
+        # mean and log-variance).
         seen = feat if ck.agent.belief_rms is None else ck.agent.belief_rms.normalize(
             torch.from_numpy(feat)).numpy()
         print(f"{path} ({ck.cfg.variant}, {ck.meta.get('env_steps'):,} env steps): mean-action "

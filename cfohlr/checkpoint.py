@@ -374,6 +374,10 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("vae", "tbptt"): 0,
     ("vae", "decoder_next_state"): False,
     ("vae", "decoder_dropout"): 0.0,
+    # Before SDVT's policy conditioning became options (issue 32 item 3): raw belief, free std.
+    ("model", "action_std_min"): 0.0,
+    ("model", "action_std_max"): 0.0,
+    ("model", "belief_embed_dim"): 0,
 }
 
 # Levers that became core options: (lever, field) -> (section, name). A config.json written while

@@ -100,7 +100,17 @@ class ModelConfig:
     critic_hidden: tuple[int, ...] = (128, 128)
     """Hidden sizes of the critic V(s, z) (VariBAD: 128, 128)."""
     init_log_std: float = 0.0
-    """Initial state-independent log standard deviation of the Gaussian policy (ours)."""
+    """Initial state-independent log standard deviation of the Gaussian policy (ours; SDVT's
+    init std 1.0 is the same)."""
+    action_std_min: float = 0.0
+    """Lower end of the policy's std, soft-clipped into [action_std_min, action_std_max] in
+    log space (SDVT's DiagGaussian: 0.5); 0 with action_std_max 0 = unbounded (ours)."""
+    action_std_max: float = 0.0
+    """Upper end of the policy's std (SDVT: 1.5); 0 = unbounded (ours)."""
+    belief_embed_dim: int = 0
+    """Width of the tanh embedding, one per part, of the belief the policy and critic read: the
+    posterior mean and log-variance, and the mixture weights q(y) when K_y > 1 (SDVT's
+    policy_latent_embedding_dim / policy_prob_embedding_dim: 64). 0 = the raw features (ours)."""
 
 
 @dataclass(frozen=True)
@@ -449,6 +459,9 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "model.gate_logit_scale": (0, None, True),
     "model.moe_dim": (1, None, False),
     "model.hyper_hidden": (1, None, False),
+    "model.action_std_min": (0, None, False),
+    "model.action_std_max": (0, None, False),
+    "model.belief_embed_dim": (0, None, False),
     "ppo.lr": (0, None, True),
     "ppo.clip": (0, None, True),
     "ppo.epochs": (1, None, False),
@@ -605,6 +618,10 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
     if not problems:
         if not re.fullmatch(r"cpu|cuda(:\d+)?", str(cfg.device)):
             report("device", cfg.device, "must be cpu, cuda or cuda:N")
+        lo, hi = cfg.model.action_std_min, cfg.model.action_std_max
+        if (lo, hi) != (0.0, 0.0) and not 0 < lo < hi:
+            report("model.action_std_min", lo,
+                   f"with action_std_max = {hi:g} needs 0 < min < max (both 0: unbounded)")
         if not cfg.model.decoder_hidden:
             report("model.decoder_hidden", cfg.model.decoder_hidden, "needs at least one layer")
         if (classes is not None and cfg.env.benchmark in ("ml1", "smoke")

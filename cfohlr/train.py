@@ -415,7 +415,7 @@ class Trainer:
         row["success_max"] = float(succ.amax(0).mean())
         row |= {f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics
         row["ppo/lr"] = lr
-        row["action_std"] = float(self.agent.log_std.detach().exp().mean())
+        row["action_std"] = float(self.agent.action_log_std().detach().exp().mean())
         with torch.no_grad():
             gates = self.agent.gate_weights(batch.instr.to(self.device))
         if gates is not None:

@@ -20,8 +20,11 @@ from cfohlr.models.factory import build_modules
 SIZES = {"obs_dim": 39, "act_dim": 4, "instr_dim": 8, "n_components": 3}
 
 
-def make(variant: str = "cfohlr", task_decoder_coef: float = 0.0):
+def make(variant: str = "cfohlr", task_decoder_coef: float = 0.0, sdvt_policy: bool = False):
     cfg = dataclasses.replace(preset("smoke"), variant=variant)
+    if sdvt_policy:  # SDVT's embedded belief and std range (issue 32 item 3)
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+            cfg.model, belief_embed_dim=8, action_std_min=0.5, action_std_max=1.5))
     # The belief normaliser on, so that its statistics make the round trip too.
     cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, norm_belief=True),
                               experimental=dataclasses.replace(
@@ -51,10 +54,14 @@ def actions_of(agent, obs_rms, cfg, instr_dim):
     return a, v
 
 
-@pytest.mark.parametrize("variant, task_decoder_coef", [
-    ("cfohlr", 0.0), ("varibad", 0.0), ("no_c2f", 0.0), ("cfohlr", 1.0)])
-def test_save_load_gives_identical_actions(tmp_path, variant, task_decoder_coef):
-    cfg, meta, agent, obs_rms, scaler = make(variant, task_decoder_coef)
+@pytest.mark.parametrize("variant, task_decoder_coef, sdvt_policy", [
+    ("cfohlr", 0.0, False), ("varibad", 0.0, False), ("no_c2f", 0.0, False),
+    ("cfohlr", 1.0, False), ("cfohlr", 0.0, True), ("varibad", 0.0, True)])
+def test_save_load_gives_identical_actions(tmp_path, variant, task_decoder_coef, sdvt_policy):
+    cfg, meta, agent, obs_rms, scaler = make(variant, task_decoder_coef, sdvt_policy)
+    if sdvt_policy:  # a std inside the range's soft clip, so the clip is part of the trip
+        with torch.no_grad():
+            agent.log_std.copy_(torch.tensor([-0.9, -0.2, 0.1, 0.8]))
     ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg == cfg and ck.meta["env_steps"] == 960
@@ -101,6 +108,8 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
     def old_layout(data):
         del data["ppo"]["norm_belief"]
         del data["model"]["gate_logit_scale"]
+        for name in ("action_std_min", "action_std_max", "belief_embed_dim"):
+            del data["model"][name]
         del data["experimental"]
         data["env"] |= {"hide_objects": False, "goal_observable": False}
         for name in ("reconstruction", "kl_to", "contrastive_mean", "similarity"):
@@ -125,6 +134,8 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
                                      if k != "checksums"}))
     ck = ckpt_io.load(tmp_path / "ck")
     assert ck.cfg.ppo.norm_belief is False and ck.agent.belief_rms is None
+    assert ck.agent.belief_embed is None and torch.equal(ck.agent.action_log_std(),
+                                                         ck.agent.log_std)
     assert ck.cfg.experimental.task_decoder.coef == 2.0
     assert (ck.cfg.vae.reconstruction, ck.cfg.vae.kl_to, ck.cfg.vae.contrastive_mean) == (
         "mean", "prior", "pooled")  # the objective it was trained with
@@ -148,6 +159,8 @@ def test_a_graduated_lever_keeps_its_value_in_the_core_option(tmp_path):
 
     def lever_layout(data):
         del data["model"]["gate_logit_scale"]
+        for name in ("action_std_min", "action_std_max", "belief_embed_dim"):
+            del data["model"][name]
         data["experimental"]["gate_scale"] = {"logit_scale": 7.0}
 
     _rewrite_config(tmp_path / "ck", lever_layout)

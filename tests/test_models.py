@@ -574,9 +574,86 @@ def test_policy_distribution_and_squashing() -> None:
     assert torch.all(agent.log_std == small_cfg().model.init_log_std)
 
 
-@pytest.mark.parametrize("variant", ["cfohlr", "no_c2f"])
-def test_policy_loss_never_reaches_encoder(variant: str) -> None:
-    agent = make_agent(variant)
+def _sdvt_policy_agent(variant: str, n_components: int = 3, seed: int = 0, embed: int = 8,
+                       std: tuple[float, float] = (0.5, 1.5), norm_belief: bool = True) -> Agent:
+    cfg = small_cfg(variant)
+    cfg = dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, belief_embed_dim=embed, action_std_min=std[0],
+                                       action_std_max=std[1]),
+        ppo=dataclasses.replace(cfg.ppo, norm_belief=norm_belief))
+    torch.manual_seed(seed)
+    return Agent(cfg, OBS, ACT, INSTR, n_components if cfg.use_mixture else 1)
+
+
+def test_action_std_is_soft_clipped_in_log_space_like_sdvt() -> None:
+    """std = exp(tanh((log_std - mid) / half) * half + mid), mid and half of [log 0.5, log 1.5]
+    (SDVT's DiagGaussian._softclip, alpha 1); log-probabilities and entropy use that std."""
+    agent = _sdvt_policy_agent("no_c2f", embed=0)
+    lo, hi = math.log(0.5), math.log(1.5)
+    with torch.no_grad():
+        agent.log_std.copy_(torch.tensor([-20.0, 0.0, 0.3, 20.0]))
+    half, mid = (hi - lo) / 2, (hi + lo) / 2
+    expect = [math.exp(math.tanh((x - mid) / half) * half + mid) for x in (-20.0, 0.0, 0.3, 20.0)]
+    std = agent.action_log_std().detach().exp()
+    torch.testing.assert_close(std, torch.tensor(expect))
+    assert 0.5 <= float(std.min()) and float(std.max()) <= 1.5
+    assert abs(float(std[0]) - 0.5) < 1e-6 and abs(float(std[3]) - 1.5) < 1e-6
+    n = 5
+    obs, feat = torch.randn(n, OBS), agent.prior(n)[0]
+    torch.manual_seed(0)
+    action, logp, _ = agent.act(obs, feat, None)
+    mean, _, _ = agent.act(obs, feat, None, deterministic=True)
+    dist = Normal(mean, std)
+    torch.testing.assert_close(logp, dist.log_prob(action).sum(-1))
+    lp, ent, _ = agent.evaluate_actions(obs, feat, None, action)
+    torch.testing.assert_close(lp, dist.log_prob(action).sum(-1))
+    torch.testing.assert_close(ent, dist.entropy().sum(-1))
+    unbounded = make_agent("no_c2f")
+    assert torch.equal(unbounded.action_log_std(), unbounded.log_std)
+
+
+@pytest.mark.parametrize(("variant", "n_components", "parts"),
+                         [("cfohlr", 3, 2), ("cfohlr", 1, 1), ("varibad", 1, 1)])
+def test_embedded_belief_is_tanh_of_each_normalised_part(variant: str, n_components: int,
+                                                         parts: int) -> None:
+    """policy_feat = [tanh(W_z norm([mean, logvar]) + b_z), tanh(W_y norm(q(y)) + b_y)]; the
+    hypernetwork / MLP policy and the critic read that width."""
+    agent = _sdvt_policy_agent(variant, n_components, embed=8)
+    n, L = 6, agent.latent_dim
+    feat = torch.randn(n, agent.latent_feat_dim) * 3 + 1
+    agent.update_belief_stats(feat)
+    norm = agent.belief_rms.normalize(feat)
+    emb = agent.belief_embed
+    expect = [torch.tanh(norm[:, :2 * L] @ emb.latent.weight.T + emb.latent.bias)]
+    if parts == 2:
+        expect.append(torch.tanh(norm[:, 2 * L:] @ emb.probs.weight.T + emb.probs.bias))
+    seen = agent.policy_feat(feat)
+    assert seen.shape == (n, 8 * parts)
+    torch.testing.assert_close(seen, torch.cat(expect, -1))
+    action, _, value = agent.act(torch.randn(n, OBS), feat, torch.randn(n, INSTR))
+    assert action.shape == (n, ACT) and value.shape == (n,)
+    assert {id(p) for p in emb.parameters()} <= {id(p) for p in agent.policy_parameters()}
+
+
+def test_sdvt_policy_options_off_leave_every_weight_of_a_seed() -> None:
+    """Off (the shipped checkpoints), the agent is the one a seed gave before the options; on,
+    the parts that do not read the belief keep their weights (the embedding is built last)."""
+    plain = make_agent("cfohlr", seed=3)
+    off = _sdvt_policy_agent("cfohlr", seed=3, embed=0, std=(0.0, 0.0), norm_belief=False)
+    sp, so = plain.state_dict(), off.state_dict()
+    assert sp.keys() == so.keys() and all(torch.equal(sp[k], so[k]) for k in sp)
+    on = _sdvt_policy_agent("cfohlr", seed=3, embed=8)
+    sn = on.state_dict()
+    same = [k for k in sp if k.split(".")[0] in ("encoder", "latent_prior", "reward_decoder",
+                                                 "state_decoder", "experts", "gate")]
+    assert same and all(torch.equal(sp[k], sn[k]) for k in same)
+    assert any(k.startswith("belief_embed.") for k in sn)
+
+
+@pytest.mark.parametrize(("variant", "embed"), [("cfohlr", 0), ("no_c2f", 0), ("cfohlr", 8),
+                                                ("varibad", 8)])
+def test_policy_loss_never_reaches_encoder(variant: str, embed: int) -> None:
+    agent = make_agent(variant) if not embed else _sdvt_policy_agent(variant, embed=embed)
     n = 6
     feat, hidden = agent.prior(n)
     for _ in range(3):  # feat carries the encoder's graph: no detach here on purpose

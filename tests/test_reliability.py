@@ -345,6 +345,10 @@ def test_config_problems_name_every_bad_field():
                                                      "model.expert_hidden"]
     with pytest.raises(ConfigError, match=r"seed = -1: must be >= 0 .*\(and 3 more\)"):
         validate(bad)
+    for lo, hi in ((0.5, 0.0), (1.5, 0.5), (0.0, 1.5)):  # a std range needs 0 < min < max
+        wrong = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, action_std_min=lo,
+                                                                   action_std_max=hi))
+        assert [p.split(" = ")[0] for p in config_problems(wrong)] == ["model.action_std_min"]
 
 
 def test_out_naming_a_file_or_a_foreign_folder_is_refused(tmp_path, capsys):

@@ -7,8 +7,9 @@ trainer; `feat` is the raw belief, which the agent normalises itself (`belief_rm
 cfg.ppo.norm_belief) so that every caller of act sees the same policy. The encoder and decoders
 see raw observations and rewards.
 
-Policy: a Gaussian with state-independent learned log-std. Its mean is tanh-squashed into
-[-1, 1]; samples are not squashed (the trainer clips them before the env and keeps the unclipped
+Policy: a Gaussian with state-independent learned log-std (soft-clipped into
+[model.action_std_min, model.action_std_max] in log space when those are set, SDVT's
+DiagGaussian). Its mean is tanh-squashed into [-1, 1]; samples are not squashed (the trainer clips them before the env and keeps the unclipped
 action for log-probabilities), so log-probabilities and entropies are those of a plain Gaussian.
 """
 
@@ -21,6 +22,7 @@ from torch import Tensor, nn
 
 from cfohlr.config import Config
 from cfohlr.experimental import task_decoder
+from cfohlr.models.belief_embedding import BeliefEmbedding
 from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, build_reward_decoder
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
@@ -32,7 +34,8 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # Parts that belong to the VAE (trained by the VAE objective only, cfohlr.algo.vae_update);
 # everything else is trained by PPO.
 _VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder", "task_decoder")
-_POLICY_PARTS = ("experts", "gate", "hypernet", "policy_mlp", "critic", "log_std")
+_POLICY_PARTS = ("experts", "gate", "hypernet", "policy_mlp", "critic", "log_std",
+                 "belief_embed")
 
 
 class Agent(nn.Module):
@@ -68,8 +71,10 @@ class Agent(nn.Module):
                                                 m.action_embed_dim)
                               if m.decode_state else None)
 
-        # Policy and critic.
+        # Policy and critic. seen_dim: the width of the belief they read (embedded or raw).
         feat_dim = self.encoder.feat_dim
+        parts = 2 if n_components > 1 else 1
+        seen_dim = m.belief_embed_dim * parts if m.belief_embed_dim else feat_dim
         self.experts: SkillExperts | None = None
         self.gate: InstructionGate | None = None
         self.hypernet: HyperHead | None = None
@@ -77,11 +82,13 @@ class Agent(nn.Module):
         if self.use_c2f:
             self.experts = SkillExperts(obs_dim, m.expert_hidden, m.moe_dim, m.n_experts)
             self.gate = InstructionGate(instr_dim, m.n_experts, m.gate_logit_scale)
-            self.hypernet = HyperHead(feat_dim, m.moe_dim, act_dim, m.hyper_hidden)
+            self.hypernet = HyperHead(seen_dim, m.moe_dim, act_dim, m.hyper_hidden)
         else:
-            self.policy_mlp = MLP(obs_dim + feat_dim, m.policy_hidden, act_dim)
-        self.critic = MLP(obs_dim + feat_dim, m.critic_hidden, 1)
+            self.policy_mlp = MLP(obs_dim + seen_dim, m.policy_hidden, act_dim)
+        self.critic = MLP(obs_dim + seen_dim, m.critic_hidden, 1)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(m.init_log_std)))
+        self._log_std_range = ((math.log(m.action_std_min), math.log(m.action_std_max))
+                               if m.action_std_max > 0 else None)
         # Running statistics of the belief features the policy and critic see (VariBAD's
         # norm_latent_for_policy): posterior means spread ~0.3 while normalised observations
         # have unit scale, so unnormalised the task signal is a small input. Buffers only, so
@@ -92,6 +99,10 @@ class Agent(nn.Module):
         self.task_decoder = task_decoder.build(
             cfg.experimental.task_decoder,
             lambda: MLP(m.latent_dim, m.decoder_hidden, task_decoder.GOAL_DIM, activation="relu"))
+        # SDVT's embedded belief (model.belief_embed_dim), built after every other part so that
+        # the other weights of a seed are the same with and without it; None when off.
+        self.belief_embed = (BeliefEmbedding(m.latent_dim, n_components, m.belief_embed_dim)
+                             if m.belief_embed_dim else None)
 
     # ------------------------------------------------------------------ belief
     @property
@@ -109,10 +120,24 @@ class Agent(nn.Module):
         if self.belief_rms is not None:
             self.belief_rms.update(feats)
 
-    def _policy_feat(self, feat: Tensor) -> Tensor:
-        # detach: policy gradients never reach the encoder.
+    def policy_feat(self, feat: Tensor) -> Tensor:
+        """The belief as the policy and critic read it: raw features (..., F) -> normalised
+        (belief_rms) and embedded (belief_embed), each when configured: (..., F') with F' = F
+        or model.belief_embed_dim per part. Detached first: policy gradients never reach the
+        encoder."""
         feat = feat.detach()
-        return self.belief_rms.normalize(feat) if self.belief_rms is not None else feat
+        if self.belief_rms is not None:
+            feat = self.belief_rms.normalize(feat)
+        return self.belief_embed(feat) if self.belief_embed is not None else feat
+
+    def action_log_std(self) -> Tensor:
+        """The policy's log-std (act_dim,): log_std, soft-clipped into [log action_std_min,
+        log action_std_max] with SDVT's tanh form when a range is set."""
+        if self._log_std_range is None:
+            return self.log_std
+        lo, hi = self._log_std_range
+        half, mid = (hi - lo) / 2, (hi + lo) / 2
+        return torch.tanh((self.log_std - mid) / half) * half + mid
 
     def prior(self, batch: int) -> tuple[Tensor, Tensor]:
         """Belief before any transition: (feat (B, F), hidden (B, gru_hidden) zeros)."""
@@ -154,9 +179,9 @@ class Agent(nn.Module):
         o_moe = mixture_of_experts(self.gate(instr), self.experts(obs))
         return torch.tanh(self.hypernet(feat, o_moe))
 
-    def _log_prob(self, action: Tensor, mean: Tensor) -> Tensor:
-        z = (action - mean) * torch.exp(-self.log_std)
-        return (-0.5 * z.pow(2) - self.log_std - _HALF_LOG_2PI).sum(-1)
+    def _log_prob(self, action: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:
+        z = (action - mean) * torch.exp(-log_std)
+        return (-0.5 * z.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
 
     def act(self, obs: Tensor, feat: Tensor, instr: Tensor | None, deterministic: bool = False,
             noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -164,19 +189,20 @@ class Agent(nn.Module):
         (B, act_dim) unclipped, logp (B,), value (B,)). deterministic: the action is the mean.
         noise (B, act_dim): the standard-normal draw to use (default: drawn here from torch's
         RNG), so that envs acted on in groups get the numbers one draw for all would give."""
-        feat = self._policy_feat(feat)
+        feat = self.policy_feat(feat)
         obs_feat = torch.cat([obs, feat], dim=-1)
         mean = self._action_mean(obs, feat, instr, obs_feat)
         # log N(mean + std * eps; mean, std) = -|eps|^2 / 2 - sum(log_std) - A log(2 pi) / 2:
         # fewer ops than _log_prob on the hot path; the value is the same. (Policy gradients
         # come from evaluate_actions, which scores a stored action.)
-        norm = self.log_std.sum() + self.act_dim * _HALF_LOG_2PI
+        log_std = self.action_log_std()
+        norm = log_std.sum() + self.act_dim * _HALF_LOG_2PI
         if deterministic:
             action = mean
             logp = (-norm).expand(mean.shape[0])
         else:
             eps = torch.randn_like(mean) if noise is None else noise.to(mean)
-            action = torch.addcmul(mean, torch.exp(self.log_std), eps)
+            action = torch.addcmul(mean, torch.exp(log_std), eps)
             logp = -0.5 * (eps * eps).sum(-1) - norm
         return action, logp, self.critic(obs_feat).squeeze(-1)
 
@@ -184,16 +210,17 @@ class Agent(nn.Module):
                          ) -> tuple[Tensor, Tensor, Tensor]:
         """obs (N, obs_dim), feat (N, F) raw belief, instr (N, D), action (N, act_dim) unclipped
         -> (logp (N,), entropy (N,) in nats, value (N,))."""
-        feat = self._policy_feat(feat)
+        feat = self.policy_feat(feat)
         obs_feat = torch.cat([obs, feat], dim=-1)
         mean = self._action_mean(obs, feat, instr, obs_feat)
-        entropy = (0.5 + _HALF_LOG_2PI + self.log_std).sum().expand(obs.shape[0])
-        return self._log_prob(action, mean), entropy, self.critic(obs_feat).squeeze(-1)
+        log_std = self.action_log_std()
+        entropy = (0.5 + _HALF_LOG_2PI + log_std).sum().expand(obs.shape[0])
+        return self._log_prob(action, mean, log_std), entropy, self.critic(obs_feat).squeeze(-1)
 
     def value(self, obs: Tensor, feat: Tensor, instr: Tensor | None = None) -> Tensor:
         """V(s, feat): obs (B, obs_dim), feat (B, F) -> (B,). instr is unused (the critic
         conditions on the belief, not the instruction)."""
-        return self.critic(torch.cat([obs, self._policy_feat(feat)], dim=-1)).squeeze(-1)
+        return self.critic(torch.cat([obs, self.policy_feat(feat)], dim=-1)).squeeze(-1)
 
     # ------------------------------------------------------------------ parameters
     def _params_of(self, parts: tuple[str, ...]) -> list[nn.Parameter]:
