@@ -13,6 +13,10 @@ middle of a save leaves the previous checkpoint loadable; `recover` finishes a s
 its two renames. meta.json, written last, holds the sha256 of each tensor file, which `load`
 checks, and `load` refuses tensors that are not finite. A trainer holds `RunLock` on the
 checkpoint for the whole run (a `.NAME.lock` file beside it), so two never write one folder.
+
+Importing this module costs no torch: the JSON side (resolve, read_meta, upgrade_config, the
+lock) serves readers that never build an agent, such as the workbench's first page; torch,
+safetensors and the models are imported by the functions that move tensors.
 """
 
 from __future__ import annotations
@@ -27,16 +31,16 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import torch
-from safetensors.torch import load_file, save_file
+from typing import TYPE_CHECKING, Any
 
 from cfohlr.config import Config, from_dict, to_dict
 from cfohlr.experimental import LEVERS
-from cfohlr.models.agent import Agent
-from cfohlr.models.factory import build_modules
-from cfohlr.models.normalization import RewardScaler, RunningMeanStd
+
+if TYPE_CHECKING:
+    import torch
+
+    from cfohlr.models.agent import Agent
+    from cfohlr.models.normalization import RewardScaler, RunningMeanStd
 
 FORMAT = "cfohlr-checkpoint"
 FORMAT_VERSION = 1
@@ -102,6 +106,9 @@ def save(path: str | Path, cfg: Config, meta: dict[str, Any], agent: Agent, obs_
     `copy_in` maps file names to files copied into the new folder (e.g. the live progress.csv);
     files named in `keep_files` that exist in the old folder and are not copied in are carried over.
     """
+    import torch
+    from safetensors.torch import save_file
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp"
@@ -466,6 +473,11 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     device overrides the saved config's device (e.g. "cpu" for a checkpoint trained on cuda).
     Raises CheckpointError with one line for a missing, truncated, foreign or newer checkpoint.
     """
+    import torch
+    from safetensors.torch import load_file
+
+    from cfohlr.models.factory import build_modules
+
     path = resolve(path)
     meta = read_meta(path)
     try:
@@ -548,6 +560,8 @@ def _verify(path: Path, name: str, checksums: dict[str, Any]) -> None:
 
 def first_non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
     """The name of the first floating-point tensor holding NaN or inf, or None."""
+    import torch
+
     for name, value in tensors.items():
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
             return name

@@ -39,14 +39,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import stats
-from cfohlr.rollout import TaskSelectionError, open_sampler, run_meta_episodes, select_tasks
-from cfohlr.tasks import Benchmark, TaskSpec, load_benchmark
+
+if TYPE_CHECKING:
+    from cfohlr.tasks import Benchmark, TaskSpec
+
+# The eval.json side (store, read, describe, aggregate) imports no torch and no Meta-World:
+# readers such as the workbench's first page use it; running an evaluation imports them.
 
 SCHEMA = "cfohlr-eval"
 SCHEMA_VERSION = 1
@@ -134,6 +138,9 @@ def plan_evaluation(ck: ckpt_io.Checkpoint, *, split: str = "test", goals: int =
     seeds = [int(s) for s in seeds] or [0]
     if goals < 1:
         raise EvaluationError(f"--goals must be >= 1, got {goals}")
+    from cfohlr.rollout import TaskSelectionError, select_tasks
+    from cfohlr.tasks import load_benchmark
+
     bench = load_benchmark(ck.cfg.env)
     notes: list[str] = []
     if classes is not None:
@@ -190,6 +197,7 @@ def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int 
     receiving the env steps of every step. instructions: what the gate reads
     (instruction_texts)."""
     from cfohlr.language import embed_instructions
+    from cfohlr.rollout import open_sampler, run_meta_episodes
 
     instr, _ = embed_instructions(ck.cfg, instruction_texts(plan.benchmark, instructions))
     instr = instr if ck.cfg.use_language else None

@@ -5,7 +5,7 @@ import streamlit as st
 
 from cfohlr.analysis import figures, gates
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, checkpoints, links, session
+from workbench import cached, checkpoints, curves, links, session
 from workbench.exports import chart, stem, table
 
 st.title("Expert gates")
@@ -21,7 +21,7 @@ if held_out:
     st.caption(f"Rows marked *held out* are the test split's classes ({len(held_out)} of "
                f"{len(gate_table.labels)}): training never saw their tasks or instructions.")
 chart(cached.gate_heatmap(folder), stem(folder, "gates", "heatmap"), key="gates-heatmap")
-gate_fig = cached.diagnostics(folder, "gate")
+gate_fig = curves.diagnostics(folder, "gate")
 with st.expander("Gates over training"):
     if gate_fig is None:
         st.caption("This checkpoint's progress.csv predates the gate diagnostics (entropy over "

@@ -5,7 +5,7 @@ from functools import partial
 import streamlit as st
 
 from cfohlr.rollout import TaskSelectionError
-from workbench import cached, links, session
+from workbench import cached, curves, links, session
 from workbench.exports import chart, stem, table
 
 st.title("Latent space")
@@ -17,7 +17,7 @@ st.caption("z_t is the posterior mean of the task encoder after t transitions of
            "silhouette score on z itself, not on the 2-D picture.")
 
 with st.expander("What the belief held during training"):
-    belief_fig = cached.diagnostics(folder, "belief")
+    belief_fig = curves.diagnostics(folder, "belief")
     if belief_fig is None:
         st.caption("This checkpoint's progress.csv predates the belief diagnostics (posterior "
                    "std, spread of posterior means across tasks, KL per dimension, goal read-out).")

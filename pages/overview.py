@@ -2,7 +2,7 @@
 
 import streamlit as st
 
-from workbench import cached, checkpoints, navigation, session
+from workbench import checkpoints, curves, navigation, session
 from workbench.exports import chart, stem, table
 
 st.title("CFOHLR workbench")
@@ -28,17 +28,17 @@ st.header(f"{card.variant} on {card.benchmark}")
 left, right = st.columns([3, 2])
 with left:
     found = checkpoints.find_checkpoints()
-    siblings = cached.same_variant(folder, found)
+    siblings = curves.same_variant(folder, found)
     c1, c2 = st.columns([3, 2])
     # Smoothed by default (noisy per-iteration success hides the trend), over a window that
     # depends on the run's length; both choices live in the URL (?smooth=&x=), left out at
     # their defaults.
-    n_rows = cached.progress_rows(folder)
-    default_smooth = cached.default_smoothing(n_rows)
+    n_rows = curves.progress_rows(folder)
+    default_smooth = curves.default_smoothing(n_rows)
     session.from_url("curves-smooth", "smooth", int)
-    session.keep_in_range("curves-smooth", 1, cached.MAX_SMOOTHING)
+    session.keep_in_range("curves-smooth", 1, curves.MAX_SMOOTHING)
     st.session_state.setdefault("curves-smooth", default_smooth)
-    smooth = c1.slider("Smoothing (moving average, iterations)", 1, cached.MAX_SMOOTHING,
+    smooth = c1.slider("Smoothing (moving average, iterations)", 1, curves.MAX_SMOOTHING,
                        key="curves-smooth",
                        help=f"Default: {default_smooth} of this run's {n_rows} iterations")
     session.to_url("smooth", None if smooth == default_smooth else str(smooth))
@@ -49,16 +49,16 @@ with left:
     x_axis = c2.segmented_control(
         "x axis", axes, key="curves-x",
         format_func=lambda v: {"env_steps": "env steps", "wall_time_s": "wall time"}[v],
-        disabled=not cached.has_wall_time(folder)) or axes[0]
+        disabled=not curves.has_wall_time(folder)) or axes[0]
     session.to_url("x", None if x_axis == axes[0] else x_axis)
-    if not cached.has_wall_time(folder):
+    if not curves.has_wall_time(folder):
         x_axis = axes[0]
     others = st.multiselect(
         "Overlay", [p for p in found if p != folder], key=f"curves-overlay-{folder}",
         default=siblings, format_func=lambda p: checkpoints.entry(p).title,
         help="Other runs drawn on the same axes (dashed); starts with this variant's other "
              "seeds")
-    fig = cached.learning_curves(folder, smooth, others, x_axis)
+    fig = curves.learning_curves(folder, smooth, others, x_axis)
     if fig is None:
         st.info("This checkpoint has no progress.csv rows (it was not trained by `cfohlr train`, "
                 "or its first iteration is still running).")

@@ -5,7 +5,7 @@ import time
 import streamlit as st
 
 from cfohlr.config import PRESETS, VARIANTS
-from workbench import cached, checkpoints, session, training
+from workbench import checkpoints, curves, session, training
 from workbench.exports import chart, stem
 
 RUN_KEY = "training-run"
@@ -49,7 +49,7 @@ if on_disk:
         rows = training.read_rows(other)
         st.caption(f"{len(rows)} iterations, {int(float(rows[-1]['env_steps'])):,} env steps"
                    if rows else "no progress rows yet")
-        fig = cached.learning_curves(other)
+        fig = curves.learning_curves(other)
         if fig is not None:
             chart(fig, stem(other, "learning_curves"), key="training-other-curves")
 
@@ -90,7 +90,7 @@ def live() -> None:
     st.progress(min(1.0, done / max(1, job.total_env_steps)), text=text)
     st.button("Stop (saves a checkpoint)", on_click=_stop, args=(job.name,),
               disabled=not job.running, key="training-stop", icon=":material/stop:")
-    fig = cached.learning_curves(job.out)
+    fig = curves.learning_curves(job.out)
     if fig is not None:
         chart(fig, stem(job.out, "learning_curves"), key="training-curves")
     with st.expander("Log"):

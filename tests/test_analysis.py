@@ -113,7 +113,9 @@ def test_collect_latents_caches_by_checkpoint_and_request(plain_ckpt, monkeypatc
     def boom(*args, **kwargs):
         raise AssertionError("the cache should have answered")
 
-    monkeypatch.setattr(latents, "run_meta_episodes", boom)
+    import cfohlr.rollout  # collect_latents imports the loop from there when it runs
+
+    monkeypatch.setattr(cfohlr.rollout, "run_meta_episodes", boom)
     b = latents.collect_latents(plain_ckpt, split="train", goals=2, horizon=5)
     np.testing.assert_array_equal(a.z, b.z)
     monkeypatch.undo()

@@ -156,6 +156,25 @@ def test_overview_shows_curves_and_card(with_checkpoint: Path) -> None:
     assert any(b.label == "HTML" for b in at.get("download_button"))
 
 
+HEAVY = ("torch", "metaworld", "mujoco", "transformers", "sklearn")
+"""What the Overview must not wait for (issue 36: first plot in seconds on a slow machine)."""
+
+
+def test_the_overview_imports_no_torch_or_metaworld(with_checkpoint: Path) -> None:
+    """The first page a user sees draws its curves, card and evaluation from JSON and CSV: run
+    in a fresh interpreter, it leaves torch, Meta-World, MuJoCo, transformers and sklearn
+    unimported (the other pages import them when they need them)."""
+    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
+            f"at = AppTest.from_file({APP!r}, default_timeout=120).run()\n"
+            "assert not at.exception, at.exception[0].message\n"
+            "assert at.get('plotly_chart'), 'no curves drawn'\n"
+            f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env=os.environ.copy(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
 def test_a_typed_folder_that_is_no_checkpoint_says_why(with_checkpoint: Path, tmp_path: Path
                                                         ) -> None:
     at = app()

@@ -20,13 +20,9 @@ from typing import Any
 import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.rollout import (
-    TaskSelectionError,
-    find_task,
-    open_sampler,
-    run_meta_episodes,
-    select_tasks,
-)
+
+# Reading a cached LatentSet and embedding it (the figures) import no torch or Meta-World; the
+# functions that collect latents import cfohlr.rollout, cfohlr.tasks and cfohlr.language.
 
 CACHE_DIR = "cache"
 CACHE_VERSION = 1
@@ -118,6 +114,8 @@ def _selection(ck: ckpt_io.Checkpoint, bench: Any, tasks: Sequence[str] | None,
                deterministic: bool, horizon: int | None, seed: int
                ) -> tuple[tuple[Any, ...], int, Path]:
     """The tasks a latent request selects, its horizon and its cache file."""
+    from cfohlr.rollout import TaskSelectionError, find_task, select_tasks
+
     if tasks is not None:
         specs = tuple(find_task(bench, t, split) for t in tasks)
     else:
@@ -158,6 +156,7 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     tqdm bar (True), none, or a callable receiving the env steps of every step.
     """
     from cfohlr.language import embed_instructions
+    from cfohlr.rollout import open_sampler, run_meta_episodes
     from cfohlr.tasks import load_benchmark
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)

@@ -11,11 +11,13 @@ agent has a task decoder (`build` returns None when the lever is off).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
-from torch import Tensor, nn
+if TYPE_CHECKING:
+    from torch import Tensor, nn
 
 NAME = "task_decoder"
 GOAL_DIM = 3
@@ -38,38 +40,48 @@ LEGACY_TENSORS = {"agent.goal_mean": "agent.task_decoder.goal_mean",
 """Tensor names of checkpoints written before the redesign -> today's (prefixes end in '.')."""
 
 
-class TaskDecoder(nn.Module):
-    """p(goal | z): `net` maps z (..., L) to the standardised goal (..., 3)."""
+@functools.cache
+def _decoder_class() -> type[nn.Module]:
+    """The TaskDecoder module class, defined on first use: importing the lever (the config does,
+    and the workbench reads configs) then costs no torch import."""
+    import torch
+    from torch import nn
 
-    def __init__(self, net: nn.Module) -> None:
-        super().__init__()
-        self.net = net
-        self.register_buffer("goal_mean", torch.zeros(GOAL_DIM))
-        self.register_buffer("goal_std", torch.ones(GOAL_DIM))
+    class TaskDecoder(nn.Module):
+        """p(goal | z): `net` maps z (..., L) to the standardised goal (..., 3)."""
 
-    @torch.no_grad()
-    def set_goal_stats(self, goals: Tensor) -> None:
-        """Standardise targets by the train goals (N, 3) in metres."""
-        self.goal_mean.copy_(goals.mean(0))
-        self.goal_std.copy_(goals.std(0, correction=0).clamp_min(0.01))
+        def __init__(self, net: nn.Module) -> None:
+            super().__init__()
+            self.net = net
+            self.register_buffer("goal_mean", torch.zeros(GOAL_DIM))
+            self.register_buffer("goal_std", torch.ones(GOAL_DIM))
 
-    def forward(self, z: Tensor) -> Tensor:
-        """z (..., L) -> decoded goal (..., 3) in standard units."""
-        return self.net(z)
+        @torch.no_grad()
+        def set_goal_stats(self, goals: Tensor) -> None:
+            """Standardise targets by the train goals (N, 3) in metres."""
+            self.goal_mean.copy_(goals.mean(0))
+            self.goal_std.copy_(goals.std(0, correction=0).clamp_min(0.01))
 
-    def loss(self, z: Tensor, goal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """z (M, B, L) sampled latents, goal (B, 3) metres -> (loss, {task_loss, task_error_m}),
-        task_error_m the mean distance in metres between decoded and true goal."""
-        g_hat = self(z)
-        loss = (g_hat - (goal - self.goal_mean) / self.goal_std).pow(2).sum(-1).mean()
-        error = (g_hat * self.goal_std + self.goal_mean - goal).norm(dim=-1).mean()
-        return loss, {"task_loss": loss, "task_error_m": error}
+        def forward(self, z: Tensor) -> Tensor:
+            """z (..., L) -> decoded goal (..., 3) in standard units."""
+            return self.net(z)
+
+        def loss(self, z: Tensor, goal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+            """z (M, B, L) sampled latents, goal (B, 3) metres -> (loss, {task_loss, task_error_m}),
+            task_error_m the mean distance in metres between decoded and true goal."""
+            g_hat = self(z)
+            loss = (g_hat - (goal - self.goal_mean) / self.goal_std).pow(2).sum(-1).mean()
+            error = (g_hat * self.goal_std + self.goal_mean - goal).norm(dim=-1).mean()
+            return loss, {"task_loss": loss, "task_error_m": error}
+
+    return TaskDecoder
 
 
-def build(settings: Settings, make_net: Callable[[], nn.Module]) -> TaskDecoder | None:
-    """The decoder around make_net() (an MLP from z to 3 values), or None when the lever is off
-    (then make_net is not called, so no random weights are drawn)."""
-    return TaskDecoder(make_net()) if settings.coef > 0 else None
+def build(settings: Settings, make_net: Callable[[], nn.Module]) -> nn.Module | None:
+    """The decoder (a TaskDecoder: `net` = make_net(), an MLP from z to 3 values, and the goal
+    statistics) or None when the lever is off (then make_net is not called, so no random
+    weights are drawn)."""
+    return _decoder_class()(make_net()) if settings.coef > 0 else None
 
 
 def label(settings: Settings) -> str | None:

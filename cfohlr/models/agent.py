@@ -9,8 +9,9 @@ see raw observations and rewards.
 
 Policy: a Gaussian with state-independent learned log-std (soft-clipped into
 [model.action_std_min, model.action_std_max] in log space when those are set, SDVT's
-DiagGaussian). Its mean is tanh-squashed into [-1, 1]; samples are not squashed (the trainer clips them before the env and keeps the unclipped
-action for log-probabilities), so log-probabilities and entropies are those of a plain Gaussian.
+DiagGaussian). Its mean is tanh-squashed into [-1, 1]; samples are not squashed (the trainer
+clips them before the env and keeps the unclipped action for log-probabilities), so
+log-probabilities and entropies are those of a plain Gaussian.
 """
 
 from __future__ import annotations

@@ -1,0 +1,224 @@
+"""What a user waits for in the workbench, in a real browser (Debian's chromium driven by
+playwright, headless, software WebGL), on the repo's checkpoints/ (issue 36's table). Each row is
+timed once per round from the user's action to what the page shows:
+
+    startup  `streamlit run workbench/app.py` started -> the health check answers (http_s) ->
+             the Overview's first plot is drawn (first_plot_s); the browser is already open
+    gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
+    export   a PNG of the Overview's chart: the click -> the file downloaded
+
+    .venv/bin/python benchmarks/workbench_browser.py [--rows startup gates export] [--rounds 3]
+        [--tree DIR ...] [--json FILE]
+
+--tree runs the rows for each source tree given (a worktree of another commit, say: `git
+worktree add --detach /tmp/before COMMIT`), alternating them round by round, so that a before
+and an after share one run's load.
+
+Times are medians (and maxima) over rounds, in seconds; the load average is printed beside them
+(other users share the CPUs). Compare rows measured in one run (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+# This folder first on sys.path would shadow the workbench package (benchmarks/workbench.py).
+if sys.path and Path(sys.path[0] or ".").resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
+
+ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                 "--disable-background-networking", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader"]
+ROWS = ("startup", "gates", "export")
+GATES_CHECKPOINT = "checkpoints/ml10-cfohlr-s0"
+EDITS = ("open the drawer", "press the button from the top", "push the puck to the goal",
+         "close the window", "pick up the peg and insert it")
+PLOT_DRAWN = ("() => { const c = document.querySelector('[data-testid=\"stPlotlyChart\"]');"
+              " return !!(c && c.querySelector('.main-svg')) }")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`streamlit run workbench/app.py` on a free loopback port; t0 is its start."""
+
+    def __init__(self, log: Path, tree: Path = ROOT) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        env = {**os.environ, "CFOHLR_VISER_PORT": str(_free_port())}
+        self._log = open(log, "wb")
+        self.t0 = time.perf_counter()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "streamlit", "run", "workbench/app.py", "--server.address",
+             "127.0.0.1", "--server.port", str(self.port), "--server.headless", "true",
+             "--browser.gatherUsageStats", "false"], cwd=tree, env=env, stdout=self._log,
+            stderr=subprocess.STDOUT)
+
+    def wait_healthy(self, timeout: float = 120.0) -> float:
+        """Seconds from the start until /_stcore/health answers ok."""
+        end = time.perf_counter() + timeout
+        while time.perf_counter() < end:
+            try:
+                with urllib.request.urlopen(f"{self.url}/_stcore/health", timeout=2) as r:
+                    if r.read() == b"ok":
+                        return time.perf_counter() - self.t0
+            except OSError:
+                pass
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise RuntimeError(f"streamlit did not start; its log: {self._log.name}")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self._log.close()
+
+
+def _settled(page) -> None:
+    page.wait_for_function(
+        "() => { const w = document.querySelector('[data-testid=\"stStatusWidget\"]');"
+        " return (!w || !/Running|Stop/.test(w.innerText))"
+        " && !document.querySelector('[data-testid=\"stSkeleton\"]') }")
+
+
+def startup(browser, tmp: Path, tree: Path) -> dict[str, float]:
+    """One cold start: a new server, a new tab at the Overview."""
+    tab = browser.new_page(viewport={"width": 1440, "height": 1000})
+    server = Server(tmp / "streamlit-startup.log", tree)
+    try:
+        http = server.wait_healthy()
+        tab.goto(server.url + "/")
+        tab.wait_for_function(PLOT_DRAWN, timeout=300_000)
+        return {"http_s": http, "first_plot_s": time.perf_counter() - server.t0}
+    finally:
+        tab.close()
+        server.stop()
+
+
+def gate_edits(tab, url: str, rounds: int) -> list[float]:
+    """Enter on a new instruction -> the total variation shown changes."""
+    # An ML10 checkpoint: its gates differ by instruction (an ML1 one's barely do, and a TV
+    # shown to 3 decimals may not change).
+    tab.goto(url + f"/?page=gates&checkpoint={GATES_CHECKPOINT}")
+    tab.get_by_role("heading", name="Expert gates").first.wait_for()
+    _settled(tab)
+    box = tab.get_by_label("Instruction (press Enter to update)")
+    metric = tab.locator("[data-testid='stMetric']").filter(has_text="Total variation")
+    times = []
+    for i in range(rounds):
+        before = metric.inner_text()
+        # Texts far apart, so that successive ones never show the same TV to 3 decimals.
+        box.fill(EDITS[i % len(EDITS)] + f" ({i // len(EDITS) + 1})")
+        t0 = time.perf_counter()
+        box.press("Enter")
+        tab.wait_for_function("([sel, old]) => { const m = [...document.querySelectorAll(sel)]"
+                              ".find(e => e.innerText.includes('Total variation'));"
+                              " return m && m.innerText !== old }",
+                              arg=["[data-testid='stMetric']", before], timeout=120_000)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def png_exports(tab, url: str, rounds: int) -> list[float]:
+    """The Overview chart's PNG button: click -> download finished."""
+    tab.goto(url + "/")
+    tab.wait_for_function(PLOT_DRAWN, timeout=300_000)
+    _settled(tab)
+    times = []
+    for _ in range(rounds):
+        button = tab.get_by_role("button", name="PNG").first
+        t0 = time.perf_counter()
+        with tab.expect_download(timeout=120_000) as info:
+            button.click()
+        info.value.path()  # waits for the file
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def _summary(times: list[float]) -> dict[str, float]:
+    return {"median": statistics.median(times), "max": max(times), "n": len(times)}
+
+
+def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[str, object]:
+    """The rows `which` for the source tree `tree`: one cold start, the in-page rows `rounds`
+    times (gate edits 4x as many)."""
+    result: dict[str, object] = {}
+    if "startup" in which:
+        result["startup"] = {k: [v] for k, v in startup(browser, tmp, tree).items()}
+    if {"gates", "export"} & set(which):
+        server = Server(tmp / "streamlit.log", tree)
+        try:
+            server.wait_healthy()
+            tab = browser.new_page(viewport={"width": 1440, "height": 1000},
+                                   accept_downloads=True)
+            tab.set_default_timeout(120_000)
+            if "gates" in which:
+                result["gate_edit_s"] = gate_edits(tab, server.url, 4 * rounds)
+            if "export" in which:
+                result["png_export_s"] = png_exports(tab, server.url, rounds)
+            tab.close()
+        finally:
+            server.stop()
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--tree", nargs="+", type=Path, default=[ROOT],
+                        help="source trees to measure (default: this one)")
+    parser.add_argument("--json", default=None, help="also write the results here")
+    args = parser.parse_args()
+    from playwright import sync_api
+
+    tmp = Path(tempfile.mkdtemp(prefix="cfohlr-bench-browser-"))
+    times: dict[str, dict[str, list[float]]] = {str(t): {} for t in args.tree}
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        for r in range(args.rounds):  # trees alternate, so that they share the load
+            for tree in args.tree:
+                # One cold start per round; the in-page rows once (they repeat inside).
+                which = [w for w in args.rows if w == "startup" or r == 0]
+                got = rows(browser, tmp, tree, which, args.rounds)
+                for name, value in got.items():
+                    flat = value.items() if isinstance(value, dict) else [("", value)]
+                    for sub, ts in flat:
+                        times[str(tree)].setdefault((name + " " + sub).strip(), []).extend(ts)
+        browser.close()
+    load = os.getloadavg()[0]
+    result = {"rounds": args.rounds, "load_avg": load,
+              "trees": {t: {k: _summary(v) for k, v in rows_.items()}
+                        for t, rows_ in times.items()}}
+    print(f"workbench in a browser, {args.rounds} rounds, load avg {load:.1f}")
+    for tree, rows_ in result["trees"].items():
+        print(f" {tree}")
+        for name, t in rows_.items():
+            print(f"  {name:<24} median {t['median']:6.2f} s  max {t['max']:6.2f} s  "
+                  f"(n {t['n']})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
