@@ -61,7 +61,8 @@ class Server:
     def __init__(self, log: Path, tree: Path = ROOT) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        env = {**os.environ, "CFOHLR_VISER_PORT": str(_free_port())}
+        # PYTHONPATH: the tree's own cfohlr and workbench, not the editable install's.
+        env = {**os.environ, "CFOHLR_VISER_PORT": str(_free_port()), "PYTHONPATH": str(tree)}
         self._log = open(log, "wb")
         self.t0 = time.perf_counter()
         self.proc = subprocess.Popen(
