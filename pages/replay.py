@@ -17,7 +17,12 @@ from pathlib import Path
 
 import streamlit as st
 
-from cfohlr.analysis.replay import MP4_HINT, RenderUnavailableError, video_formats
+from cfohlr.analysis.replay import (
+    MP4_HINT,
+    RENDER_QUALITIES,
+    RenderUnavailableError,
+    video_formats,
+)
 from cfohlr.rollout import TaskSelectionError
 from workbench import cached, checkpoints, exports, links, recordings, session
 
@@ -239,22 +244,26 @@ def player() -> None:
 def _video(folder: Path) -> None:
     """Export the shown recording(s) as a GIF or MP4, rendered offscreen by MuJoCo."""
     formats = video_formats()
-    c1, c2, c3 = st.columns([1, 2, 1], vertical_alignment="bottom")
+    c1, c2, c4, c3 = st.columns([1, 2, 1.4, 1], vertical_alignment="bottom")
     fmt = c1.radio("Format", formats, horizontal=True, key="replay-video-fmt",
                    format_func=str.upper)
     every = c2.select_slider("Frames", [1, 2, 4, 8], value=4, key="replay-video-every",
                              format_func=lambda n: "all" if n == 1 else f"every {n}th",
-                             help="Rendering takes about 0.2 s a frame without a GPU")
+                             help="Fewer frames render faster; the video keeps the episode's "
+                                  "pace")
+    quality = c4.radio("Quality", RENDER_QUALITIES, horizontal=True, key="replay-video-quality",
+                       help="fast: no shadows, reflections or anti-aliasing, about 10x "
+                            "quicker without a GPU (about 0.03 s a frame, against 0.3 s)")
     if "mp4" not in formats:
         st.caption(MP4_HINT)
     ck = session.load(folder)
     name = exports.stem(folder, "replay", requests[-1].task,
                         "side-by-side" if other is not None else "")
-    file = recordings.video_file(ck, requests, fmt, every)
+    file = recordings.video_file(ck, requests, fmt, every, quality)
     if not file.exists() and c3.button("Render video", key="replay-video-render"):
         try:
             with session.progress_box("Rendering the video") as progress:
-                recordings.render_video(ck, requests, fmt, every, progress)
+                recordings.render_video(ck, requests, fmt, every, progress, quality)
         except (RenderUnavailableError, RuntimeError) as e:
             st.error(str(e))
     if file.exists():

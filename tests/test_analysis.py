@@ -360,6 +360,34 @@ def test_rendering_gives_frames_or_says_how_to_enable_it(reach):
         assert "MUJOCO_GL" in str(e)
         return
     assert rec.frames.shape == (4, 48, 64, 3) and rec.frames.dtype == np.uint8
+    fast = replay.record(ScriptedPolicy(lambda o: np.zeros(4)), task, horizon=3, n_roll=1,
+                         render=(48, 64), render_quality="fast")
+    assert rec.meta["render_quality"] == "full" and fast.meta["render_quality"] == "fast"
+    # The same scene without shadows, reflections and anti-aliasing: close, not equal.
+    diff = np.abs(fast.frames.astype(int) - rec.frames).mean()
+    assert fast.frames.shape == rec.frames.shape and 0 < diff < 30, diff
+    with pytest.raises(ValueError, match="render quality"):
+        replay.record(ScriptedPolicy(lambda o: np.zeros(4)), task, horizon=3, n_roll=1,
+                      render=(48, 64), render_quality="best")
+
+
+def test_a_gif_keeps_the_frames_and_their_colours(tmp_path):
+    """One palette for the whole video (write_video): every frame comes back, each close to the
+    picture written, the colours of the first and of the last frames included."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(0)
+    frames = np.zeros((12, 30, 40, 3), np.uint8)
+    frames[:, :, :20] = (200, 30, 30)  # a red arm on a grey table ...
+    frames[:, :, 20:] = (120, 120, 120)
+    for i in range(12):  # ... with a blue object moving in after the first frames
+        frames[i, 10:20, 2 * i:2 * i + 8] = (20, 40, 220) if i >= 4 else (120, 120, 120)
+    frames = np.clip(frames.astype(int) + rng.integers(-3, 4, frames.shape), 0, 255).astype(np.uint8)
+    out = replay.write_video(frames, tmp_path / "v.gif", fps=10)
+    back = iio.imread(out, index=None)[..., :3]
+    assert back.shape == frames.shape
+    assert np.abs(back.astype(int) - frames).max() < 40
+    assert np.abs(back.astype(int) - frames).mean() < 4
 
 
 def test_core_modules_do_not_import_streamlit_or_viser():

@@ -175,6 +175,14 @@ def test_the_overview_imports_no_torch_or_metaworld(with_checkpoint: Path) -> No
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 
 
+def test_progress_text_estimates_the_time_left() -> None:
+    from workbench.session import progress_text
+
+    assert progress_text(0.25, 12.0) == "25% (12 s, about 36 s left)"
+    assert progress_text(0.01, 3.0) == "1% (3 s)"  # too early to say
+    assert progress_text(1.0, 40.0) == "100% (40 s)"
+
+
 def test_a_typed_folder_that_is_no_checkpoint_says_why(with_checkpoint: Path, tmp_path: Path
                                                         ) -> None:
     at = app()

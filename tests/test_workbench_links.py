@@ -141,13 +141,14 @@ def test_replay_exports_a_gif_named_after_the_checkpoint(folder: Path) -> None:
     if any(b.label == "Record" for b in at.button):
         button(at, "Record").click().run()
     at.select_slider(key="replay-video-every").set_value(8).run()
+    assert at.radio(key="replay-video-quality").value == "fast"  # the default
     if "mp4" not in replay.video_formats():
         assert any(c.value == replay.MP4_HINT for c in at.caption)
     button(at, "Render video").click().run()
     no_exception(at)
     assert not at.error, [e.value for e in at.error]
     assert any(b.label == "GIF" for b in at.get("download_button"))  # serves the cached file
-    videos = sorted((folder / "cache").glob("video-*-8.gif"))
+    videos = sorted((folder / "cache").glob("video-*-8-fast.gif"))
     assert len(videos) == 1
     import imageio.v3 as iio
 

@@ -76,7 +76,8 @@ def record(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | 
 
 
 def _run(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | None,
-         render: tuple[int, int] | None = None, render_every: int = 1) -> replay.Recording:
+         render: tuple[int, int] | None = None, render_every: int = 1,
+         render_quality: str = "full") -> replay.Recording:
     """Run the request's meta-episode through cfohlr.analysis.replay.record (not cached)."""
     from cfohlr.tasks import load_benchmark
 
@@ -92,7 +93,7 @@ def _run(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | No
     rec = replay.record(
         counted.agent, spec, instr=instr, obs_rms=ck.obs_rms if ck.cfg.ppo.norm_obs else None,
         horizon=H, n_roll=n_roll, deterministic=request.deterministic, seed=request.seed,
-        render=render, render_every=render_every,
+        render=render, render_every=render_every, render_quality=render_quality,
         meta={"variant": ck.cfg.variant, "checkpoint": str(ck.path),
               "env_steps": ck.meta.get("env_steps"), "instruction": text,
               "original_instruction": original},
@@ -108,16 +109,18 @@ VIDEO_SIZE = (240, 320)
 
 
 def video_file(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt: str,
-               every: int) -> Path:
+               every: int, quality: str = "fast") -> Path:
     """Where the video of these recordings (one, or a pair side by side) is cached."""
     names = "+".join(cache_file(ck, r).stem.removeprefix("replay-") for r in requests)
-    return Path(ck.path) / latents.CACHE_DIR / f"video-{names}-{every}.{fmt}"
+    return Path(ck.path) / latents.CACHE_DIR / f"video-{names}-{every}-{quality}.{fmt}"
 
 
 def render_video(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt: str = "gif",
-                 every: int = 4, progress: Progress | None = None) -> Path:
+                 every: int = 4, progress: Progress | None = None, quality: str = "fast"
+                 ) -> Path:
     """The requests' meta-episodes as a GIF or MP4 (two side by side: original | edited),
-    every `every`-th frame at the replay's speed-1 pace; cached beside the checkpoint.
+    every `every`-th frame at the replay's speed-1 pace, at render quality `quality`
+    (cfohlr.analysis.replay.RENDER_QUALITIES); cached beside the checkpoint.
 
     MuJoCo's offscreen renderer needs the recorded state, not just the geom poses the
     recording keeps, so each meta-episode is run again with rendering (the same request, so
@@ -125,7 +128,7 @@ def render_video(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt:
     """
     if fmt not in replay.video_formats():
         raise RuntimeError(replay.MP4_HINT if fmt == "mp4" else f"unknown video format {fmt!r}")
-    file = video_file(ck, requests, fmt, every)
+    file = video_file(ck, requests, fmt, every, quality)
     if file.exists():
         return file
     clips = []
@@ -133,7 +136,8 @@ def render_video(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt:
         # Each run reports its own 0..1; the bar shows the whole export.
         part = None if progress is None else (
             lambda f, i=i: progress((i + f) / len(requests)))
-        clips.append(_run(ck, request, part, render=VIDEO_SIZE, render_every=every).frames)
+        clips.append(_run(ck, request, part, render=VIDEO_SIZE, render_every=every,
+                          render_quality=quality).frames)
     frames = clips[0] if len(clips) == 1 else replay.side_by_side(clips[0], clips[1])
     file.parent.mkdir(exist_ok=True)
     tmp = file.with_name(f".{file.stem}.tmp{file.suffix}")

@@ -235,6 +235,15 @@ def no_checkpoint() -> None:
     navigation.link("training", "Go to Training")
 
 
+def progress_text(fraction: float, elapsed: float) -> str:
+    """"42% (12 s, about 16 s left)": the time left at the pace so far, once 5% is done (before
+    that the pace says little)."""
+    text = f"{100 * fraction:.0f}% ({elapsed:.0f} s"
+    if 0.05 <= fraction < 1:
+        text += f", about {elapsed * (1 - fraction) / fraction:.0f} s left"
+    return text + ")"
+
+
 @contextlib.contextmanager
 def progress_box(label: str, lazy: bool = False) -> Iterator[Progress]:
     """A status box with a progress bar for a long run; yields the progress callback.
@@ -256,7 +265,7 @@ def progress_box(label: str, lazy: bool = False) -> Iterator[Progress]:
         if "bar" not in parts:
             open_box()
         parts["bar"].progress(float(min(max(fraction, 0.0), 1.0)),
-                              text=f"{100 * fraction:.0f}% ({time.perf_counter() - t0:.0f} s)")
+                              text=progress_text(fraction, time.perf_counter() - t0))
 
     if not lazy:
         open_box()

@@ -202,8 +202,9 @@ class _Recorder:
     """Collects frames from the rollout hooks."""
 
     def __init__(self, sampler: Sampler, latent_dim: int, render: tuple[int, int] | None,
-                 camera: str, render_every: int = 1) -> None:
+                 camera: str, render_every: int = 1, render_quality: str = "full") -> None:
         self.sampler = sampler
+        self.render_quality = render_quality
         self.latent_dim = latent_dim
         self.render = render
         self.render_every = max(1, int(render_every))
@@ -247,7 +248,7 @@ class _Recorder:
         self.env = in_process_env(self.sampler, 0)
         self.geometry, self.labels = geometry_of(self.env.model)
         if self.render is not None:
-            self.renderer = _make_renderer(self.env.model, *self.render)
+            self.renderer = _make_renderer(self.env.model, *self.render, self.render_quality)
         original = type(self.env).reset
 
         def reset(*args: Any, **kwargs: Any) -> Any:
@@ -293,16 +294,32 @@ class _Recorder:
         return out
 
 
-def _make_renderer(model: Any, height: int, width: int) -> Any:
+RENDER_QUALITIES = ("fast", "full")
+"""Offscreen picture quality. "full": MuJoCo's defaults (shadows, reflections, 4x multisampling).
+"fast": without them, about 10x less time a frame in a software OpenGL (Mesa's llvmpipe: 0.03 s
+against 0.3 s at 320 x 240 on a loaded 2-core machine); the same scene, flatter and with jagged
+edges."""
+
+
+def _make_renderer(model: Any, height: int, width: int, quality: str = "full") -> Any:
     import warnings
 
     import mujoco
 
+    if quality not in RENDER_QUALITIES:
+        raise ValueError(f"render quality {quality!r}: one of {', '.join(RENDER_QUALITIES)}")
+    if quality == "fast":
+        # The env's own model (a copy per env); read when the renderer makes its framebuffer.
+        model.vis.quality.offsamples = 0
     try:
         # Without MUJOCO_GL, mujoco tries GLFW, which warns about the missing display first.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            return mujoco.Renderer(model, height=height, width=width)
+            renderer = mujoco.Renderer(model, height=height, width=width)
+        if quality == "fast":  # scene flags persist across update_scene
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return renderer
     except Exception as e:  # noqa: BLE001  (no EGL/OSMesa: mujoco raises several types)
         said = "; ".join(dict.fromkeys(str(w.message) for w in caught))
         raise RenderUnavailableError(
@@ -315,13 +332,15 @@ def _make_renderer(model: Any, height: int, width: int) -> Any:
 def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
            obs_rms: Any = None, horizon: int = 500, n_roll: int = 2, deterministic: bool = True,
            seed: int = 0, render: tuple[int, int] | None = None, camera: str = "corner",
-           render_every: int = 1, meta: dict[str, Any] | None = None,
+           render_every: int = 1, render_quality: str = "full",
+           meta: dict[str, Any] | None = None,
            sampler_factory: Callable[[], Sampler] | None = None) -> Recording:
     """Record one meta-episode of `agent` (an Agent or a rollout.ScriptedPolicy) on `task`.
 
     instr (D,) or (1, D) the instruction embedding (None for variants without a gate);
     render (height, width) also renders every render_every-th frame from `camera` (needs
-    MUJOCO_GL; about 0.2 s a frame with a software OpenGL, so a video skips frames).
+    MUJOCO_GL; with a software OpenGL about 0.3 s a frame at render_quality "full", 0.03 s at
+    "fast": RENDER_QUALITIES).
     """
     import torch
 
@@ -339,7 +358,7 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
         if sampler.n_envs != 1 or sampler.n_workers != 0:
             raise ValueError("record needs a sampler with one in-process env (n_envs=1, "
                              "n_workers=0)")
-        rec = _Recorder(sampler, latent_dim, render, camera, render_every)
+        rec = _Recorder(sampler, latent_dim, render, camera, render_every, render_quality)
         try:
             res = run_meta_episodes(agent, [task], sampler, rows, obs_rms,
                                     deterministic=deterministic, seed=seed,
@@ -354,6 +373,7 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
             "n_roll": sampler.n_roll, "deterministic": deterministic, "seed": seed,
             "latent_dim": latent_dim, "camera": camera if render else None,
             "render_every": int(render_every) if render else None,
+            "render_quality": render_quality if render else None,
             "rollout_success": res.success[0].tolist(), "rollout_return": res.returns[0].tolist(),
             "wall_time_s": round(time.perf_counter() - t0, 3), **rec.labels, **(meta or {})}
     return Recording(info, rec.geometry, a["rollout"], a["step"], a["reward"], a["success"],
@@ -432,6 +452,21 @@ def video_formats() -> tuple[str, ...]:
 MP4_HINT = "MP4 needs imageio-ffmpeg (pip install imageio-ffmpeg); GIF works without it."
 
 
+def _write_gif(frames: np.ndarray, path: Path, fps: float) -> None:
+    """A GIF with one 256-colour palette for every frame, taken from up to 8 frames spread over
+    the video: a rendered scene keeps its colours, and quantising each frame anew (imageio's
+    default) took 20x as long (2.9 s against 0.13 s for 120 frames at 320 x 240)."""
+    from PIL import Image
+
+    picks = frames[np.linspace(0, len(frames) - 1, min(8, len(frames))).round().astype(int)]
+    palette = Image.fromarray(np.concatenate(list(picks), axis=0)).quantize(
+        256, method=Image.Quantize.FASTOCTREE)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE)
+              for f in frames]
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:],
+                   duration=1000 / fps, loop=0, optimize=False)
+
+
 def write_video(frames: np.ndarray, path: str | Path, fps: float = 30) -> Path:
     """Write (F, H, W, 3) uint8 frames as a video: .mp4 needs imageio-ffmpeg; .gif always works
     (Pillow)."""
@@ -441,7 +476,7 @@ def write_video(frames: np.ndarray, path: str | Path, fps: float = 30) -> Path:
     if frames is None or len(frames) == 0:
         raise ValueError("no frames: record with render=(height, width)")
     if path.suffix.lower() == ".gif":
-        iio.imwrite(path, frames, duration=1000 / fps, loop=0)
+        _write_gif(frames, path, fps)
         return path
     if path.suffix.lower() == ".mp4" and "mp4" not in video_formats():
         raise RuntimeError(f"cannot write {path.name}: {MP4_HINT}")
