@@ -6,6 +6,8 @@ labelled for readers:
     eval.json            cfohlr.evaluate.evaluate_checkpoint on the given split and goals
     latent_scores.json   optional: silhouette scores of the task latents (cfohlr.analysis.latents)
     card.md              the model card: what, how long, where, the evaluation table, the caveat
+    views/latents-*.npz  with the latents: the workbench Latent space page's first view
+                         (cfohlr.analysis.latents.DEFAULT_VIEW), so it shows on arrival
 The resume state (optim.pt, vae_buffer.safetensors), latent caches and TensorBoard events are
 left out. The folder is assembled in a hidden sibling and renamed into place at the end, so a
 failed or interrupted ship leaves nothing half-written under --out.
@@ -343,7 +345,12 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
     the evaluation; latent_goals: per class for the latents (one meta-episode each).
     Raises ShipError / CheckpointError / EvaluationError with one line.
     """
-    from cfohlr.analysis.latents import collect_latents, latent_scores
+    from cfohlr.analysis.latents import (
+        CACHE_DIR,
+        collect_latents,
+        latent_scores,
+        store_default_view,
+    )
 
     src = ckpt_io.resolve(run)
     ckpt_io.read_meta(src)  # a clear error for a missing or incomplete checkpoint
@@ -390,6 +397,10 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
                          "env_steps": ck.meta.get("env_steps"),
                          "scores": latent_scores(lat, "all", stride).to_dict()}
             (tmp / LATENT_FILE).write_text(json.dumps(lat_block, indent=1, sort_keys=True) + "\n")
+            # The Latent space page's first view, so the shipped checkpoint shows it on arrival
+            # (views/ travels with it; its cache/ does not).
+            store_default_view(ck, progress=progress)
+            shutil.rmtree(tmp / CACHE_DIR, ignore_errors=True)
         card = write_card(ck, report, tmp, name=out.name, machine=machine or machine_description(),
                           eval_command=eval_command, latents=lat_block)
         (tmp / CARD_FILE).write_text(card)

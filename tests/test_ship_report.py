@@ -51,11 +51,34 @@ def test_ship_copies_a_loadable_checkpoint_without_resume_state(run: Path, shipp
     assert (src / "optim.pt").exists() and (src / "vae_buffer.safetensors").exists()
     names = sorted(p.name for p in shipped.iterdir())
     assert names == sorted(["model.safetensors", "config.json", "meta.json", "progress.csv",
-                            "eval.json", "latent_scores.json", "card.md"])
+                            "eval.json", "latent_scores.json", "card.md", "views"])
     ck = ckpt_io.load(shipped)
     assert ck.meta == ckpt_io.read_meta(src)
     assert (shipped / "model.safetensors").read_bytes() == (src / "model.safetensors").read_bytes()
     assert not any(p.name.startswith(".") for p in shipped.parent.iterdir())  # no temp left
+
+
+def test_a_shipped_view_answers_the_latent_page_in_any_folder(shipped: Path, tmp_path: Path,
+                                                              monkeypatch) -> None:
+    """ship stores the Latent space page's first view in views/; a copy of the folder elsewhere
+    (another clone) answers that request from it without running an episode."""
+    from cfohlr.analysis import latents
+
+    (view,) = (shipped / "views").iterdir()
+    assert view.name.startswith("latents-") and view.suffix == ".npz"
+    clone = tmp_path / "elsewhere" / shipped.name
+    shutil.copytree(shipped, clone)
+    ck = ckpt_io.load(clone)
+    assert latents.latents_stored(ck, **latents.DEFAULT_VIEW)
+    import cfohlr.rollout
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the shipped view should have answered")
+
+    monkeypatch.setattr(cfohlr.rollout, "run_meta_episodes", boom)
+    got = latents.collect_latents(ck, **latents.DEFAULT_VIEW)
+    assert got.split == "train" and len(got.task_ids) == latents.DEFAULT_VIEW["goals"]
+    assert not (clone / latents.CACHE_DIR).exists()  # read, nothing written
 
 
 def test_eval_json_is_the_evaluation_of_the_shipped_folder(shipped: Path) -> None:

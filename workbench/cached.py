@@ -29,13 +29,14 @@ from workbench.progress import Progress, counting
 
 @dataclass(frozen=True)
 class LatentRequest:
-    """What the latent page asks for."""
+    """What the latent page asks for; its defaults are the view a shipped checkpoint carries
+    (cfohlr.analysis.latents.DEFAULT_VIEW)."""
 
-    split: str = "train"
-    goals: int = 3
+    split: str = latents.DEFAULT_VIEW["split"]
+    goals: int = latents.DEFAULT_VIEW["goals"]
     """Instances per class."""
-    deterministic: bool = True
-    seed: int = 0
+    deterministic: bool = latents.DEFAULT_VIEW["deterministic"]
+    seed: int = latents.DEFAULT_VIEW["seed"]
 
 
 def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
@@ -52,11 +53,11 @@ def latent_set(folder: Path, request: LatentRequest, progress: Progress | None =
 
 
 def latents_cached(folder: Path, request: LatentRequest) -> bool:
-    """Whether the request's latents are on disk already (showing them runs nothing)."""
-    file = latents.latents_cache_file(session.load(folder), split=request.split,
-                                      goals=request.goals, deterministic=request.deterministic,
-                                      seed=request.seed)
-    return file.exists()
+    """Whether the request's latents are on disk already, shipped or cached (showing them runs
+    nothing)."""
+    return latents.latents_stored(session.load(folder), split=request.split,
+                                  goals=request.goals, deterministic=request.deterministic,
+                                  seed=request.seed)
 
 
 def stride_for(latent: latents.LatentSet, points_per_episode: int) -> int:

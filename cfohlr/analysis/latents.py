@@ -26,6 +26,12 @@ from cfohlr import checkpoint as ckpt_io
 
 CACHE_DIR = "cache"
 CACHE_VERSION = 1
+VIEWS_DIR = "views"
+"""Latent sets shipped with a checkpoint (`cfohlr ship`, `cfohlr latents --ship-view`), read
+like the cache (the same file names) and kept in git, while cache/ is local and ignored."""
+DEFAULT_VIEW: dict[str, Any] = {"split": "train", "goals": 3, "deterministic": True, "seed": 0}
+"""The request the workbench's Latent space page opens with; shipped in views/ so that a shipped
+checkpoint shows its latents on arrival."""
 STEP_CHOICES = ("all", "last", "rollout_end")
 
 
@@ -102,9 +108,13 @@ class LatentSet:
 
 
 def request_key(ck: ckpt_io.Checkpoint, request: dict[str, Any]) -> str:
-    """Hash of the checkpoint's identity (folder, save time, env steps) and a request."""
-    ident = {"path": str(Path(ck.path).resolve()), "saved_at": ck.meta.get("saved_at"),
-             "env_steps": ck.meta.get("env_steps"), "cache_version": CACHE_VERSION}
+    """Hash of the checkpoint's identity and a request. The identity is its weights (the
+    sha256 meta.json holds), save time and env steps, not its folder, so a shipped view keeps
+    its key in every clone; a checkpoint without checksums (older) is keyed by its folder."""
+    weights = (ck.meta.get("checksums") or {}).get("model.safetensors")
+    ident = {"weights": weights or str(Path(ck.path).resolve()),
+             "saved_at": ck.meta.get("saved_at"), "env_steps": ck.meta.get("env_steps"),
+             "cache_version": CACHE_VERSION, "key": 2}
     blob = json.dumps({"checkpoint": ident, "request": request}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -140,6 +150,28 @@ def latents_cache_file(ck: ckpt_io.Checkpoint, *, split: str | None = None,
                       horizon, seed)[2]
 
 
+def latents_stored(ck: ckpt_io.Checkpoint, **request: Any) -> bool:
+    """Whether collect_latents would answer this request (latents_cache_file's arguments) from
+    disk: a shipped view or the local cache."""
+    file = latents_cache_file(ck, **request)
+    return (Path(ck.path) / VIEWS_DIR / file.name).exists() or file.exists()
+
+
+def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Callable[[int], Any] = False
+                       ) -> Path:
+    """Collect DEFAULT_VIEW's latents (or take them from the cache) and keep a copy in
+    CHECKPOINT/views/, where a shipped checkpoint carries it. Returns the file."""
+    import shutil
+
+    collect_latents(ck, progress=progress, **DEFAULT_VIEW)
+    file = latents_cache_file(ck, **DEFAULT_VIEW)
+    dest = Path(ck.path) / VIEWS_DIR / file.name
+    if file.exists():  # else the shipped view itself answered
+        dest.parent.mkdir(exist_ok=True)
+        shutil.copyfile(file, dest)
+    return dest
+
+
 def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
                     tasks: Sequence[str] | None = None, *, split: str | None = None,
                     classes: Sequence[str] | None = None, goals: int | None = 5,
@@ -164,6 +196,12 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     bench = load_benchmark(ck.cfg.env)
     specs, H, file = _selection(ck, bench, tasks, split, classes, goals, deterministic, horizon,
                                 seed)
+    shipped = Path(ck.path) / VIEWS_DIR / file.name
+    if cache and shipped.exists():
+        try:
+            return LatentSet.load(shipped)
+        except (ValueError, OSError, KeyError):
+            pass  # an older format: collect anew into cache/, leave the shipped file
     if cache and file.exists():
         try:
             return LatentSet.load(file)

@@ -12,7 +12,13 @@ import numpy as np
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import figures
 from cfohlr.analysis.export import export_figures
-from cfohlr.analysis.latents import STEP_CHOICES, SeparationScores, collect_latents, latent_scores
+from cfohlr.analysis.latents import (
+    STEP_CHOICES,
+    SeparationScores,
+    collect_latents,
+    latent_scores,
+    store_default_view,
+)
 from cfohlr.rollout import TaskSelectionError
 
 
@@ -39,6 +45,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--category", default=None, help="category of the local view")
     parser.add_argument("--no-cache", action="store_true")
     parser.add_argument("--json", action="store_true", help="print the scores as JSON")
+    parser.add_argument("--ship-view", action="store_true",
+                        help="collect the workbench Latent space page's first view (train, 3 "
+                             "per class, mean action, seed 0) into CKPT/views/, which a shipped "
+                             "checkpoint carries in git (cfohlr ship does it too); other "
+                             "options are ignored")
     return parser
 
 
@@ -56,6 +67,14 @@ def _print_scores(scores: SeparationScores, n_episodes: int, steps: str, stride:
 def main(argv: list[str]) -> int:
     """Collect, score and optionally draw a checkpoint's latents; 0 done, 1 failed."""
     args = _parser().parse_args(argv)
+    if args.ship_view:
+        try:
+            ck = ckpt_io.load(args.checkpoint, device="cpu")
+            print(f"wrote {store_default_view(ck, progress=True)}")
+        except (TaskSelectionError, ckpt_io.CheckpointError, ValueError) as e:
+            print(f"cfohlr latents: {e}", file=sys.stderr)
+            return 1
+        return 0
     try:
         lat = collect_latents(args.checkpoint, args.tasks, split=args.split, classes=args.classes,
                               goals=args.goals, deterministic=not args.stochastic,
