@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import statistics
 import subprocess
@@ -41,8 +42,9 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                  "--disable-background-networking", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader"]
-ROWS = ("startup", "gates", "export")
+ROWS = ("startup", "gates", "export", "replay")
 GATES_CHECKPOINT = "checkpoints/ml10-cfohlr-s0"
+"""The checkpoints are copied to a temporary root; the URL names them by their copies' paths."""
 EDITS = ("open the drawer", "press the button from the top", "push the puck to the goal",
          "close the window", "pick up the peg and insert it")
 PLOT_DRAWN = ("() => { const c = document.querySelector('[data-testid=\"stPlotlyChart\"]');"
@@ -58,11 +60,13 @@ def _free_port() -> int:
 class Server:
     """`streamlit run workbench/app.py` on a free loopback port; t0 is its start."""
 
-    def __init__(self, log: Path, tree: Path = ROOT) -> None:
+    def __init__(self, log: Path, tree: Path = ROOT, roots: Path | None = None) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         # PYTHONPATH: the tree's own cfohlr and workbench, not the editable install's.
         env = {**os.environ, "CFOHLR_VISER_PORT": str(_free_port()), "PYTHONPATH": str(tree)}
+        if roots is not None:
+            env["CFOHLR_CHECKPOINT_ROOTS"] = str(roots)
         self._log = open(log, "wb")
         self.t0 = time.perf_counter()
         self.proc = subprocess.Popen(
@@ -120,7 +124,7 @@ def gate_edits(tab, url: str, rounds: int) -> list[float]:
     """Enter on a new instruction -> the total variation shown changes."""
     # An ML10 checkpoint: its gates differ by instruction (an ML1 one's barely do, and a TV
     # shown to 3 decimals may not change).
-    tab.goto(url + f"/?page=gates&checkpoint={GATES_CHECKPOINT}")
+    tab.goto(url + f"/?page=gates&checkpoint={ROOTS[0] / Path(GATES_CHECKPOINT).name}")
     tab.get_by_role("heading", name="Expert gates").first.wait_for()
     _settled(tab)
     box = tab.get_by_label("Instruction (press Enter to update)")
@@ -156,6 +160,53 @@ def png_exports(tab, url: str, rounds: int) -> list[float]:
     return times
 
 
+REPLAY_CHECKPOINT = "checkpoints/ml1-reach-cfohlr-s0"
+ROOTS: list[Path] = []
+"""The temporary checkpoint root of the server running the in-page rows."""
+
+
+def _red_fraction(png: bytes) -> float:
+    """Share of the pixels that are the Sawyer arm's red, lit or in shade (R > 60 and over 1.6x
+    G and B)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    red = (a[..., 0] > 60) & (a[..., 0] > 1.6 * a[..., 1]) & (a[..., 0] > 1.6 * a[..., 2])
+    return float(red.mean())
+
+
+def replay_record(tab, url: str, rounds: int) -> dict[str, list[float]]:
+    """Record on the Replay page (a fresh copy of the checkpoint, so nothing is cached) ->
+    the 3-D scene's frame is on the page (canvas_s) -> the arm is drawn in it (arm_s: red
+    pixels over 1% of the frame's screenshot)."""
+    out: dict[str, list[float]] = {"record_to_canvas_s": [], "record_to_arm_s": []}
+    for r in range(rounds):
+        tab.goto(url + f"/?page=replay&checkpoint={ROOTS[0] / Path(REPLAY_CHECKPOINT).name}"
+                 "&split=test"
+                 f"&task=reach-v3&instance={r + 1}")
+        tab.get_by_role("heading", name="Replay").first.wait_for()
+        _settled(tab)
+        record = tab.get_by_role("button", name="Record", exact=True)
+        t0 = time.perf_counter()
+        record.click()
+        frame = tab.locator("iframe").first
+        frame.wait_for(timeout=300_000)
+        out["record_to_canvas_s"].append(time.perf_counter() - t0)
+        # A screenshot waits for the canvas's next frame: the time is taken when the first one
+        # that shows the arm (over 0.5% of the frame) is back, an upper bound by the time a
+        # screenshot takes once frames come quickly (0.2-0.5 s here).
+        end = time.perf_counter() + 300
+        while time.perf_counter() < end:
+            if _red_fraction(frame.screenshot()) > 0.005:
+                break
+            tab.wait_for_timeout(250)
+        out["record_to_arm_s"].append(time.perf_counter() - t0)
+    return out
+
+
 def _summary(times: list[float]) -> dict[str, float]:
     return {"median": statistics.median(times), "max": max(times), "n": len(times)}
 
@@ -166,8 +217,14 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
     result: dict[str, object] = {}
     if "startup" in which:
         result["startup"] = {k: [v] for k, v in startup(browser, tmp, tree).items()}
-    if {"gates", "export"} & set(which):
-        server = Server(tmp / "streamlit.log", tree)
+    if {"gates", "export", "replay"} & set(which):
+        # Copies of the checkpoints the rows use, without their caches: nothing is recorded yet.
+        roots = tmp / f"roots-{len(list(tmp.glob('roots-*')))}"
+        for name in (GATES_CHECKPOINT, REPLAY_CHECKPOINT):
+            shutil.copytree(ROOT / name, roots / Path(name).name,
+                            ignore=shutil.ignore_patterns("cache"))
+        ROOTS[:] = [roots]
+        server = Server(tmp / "streamlit.log", tree, roots)
         try:
             server.wait_healthy()
             tab = browser.new_page(viewport={"width": 1440, "height": 1000},
@@ -177,6 +234,8 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
                 result["gate_edit_s"] = gate_edits(tab, server.url, 4 * rounds)
             if "export" in which:
                 result["png_export_s"] = png_exports(tab, server.url, rounds)
+            if "replay" in which:
+                result["replay"] = replay_record(tab, server.url, rounds)
             tab.close()
         finally:
             server.stop()

@@ -188,10 +188,21 @@ def _speed() -> None:
     scene.set_speed(float(st.session_state["replay-speed"]))
 
 
-@st.fragment(run_every=0.5)
+# The player reruns every 0.5 s while the scene plays (the readout and the slider follow it),
+# and every 5 s while it is paused, only to notice playback started from viser's own panel: a
+# paused Replay tab costs the server next to nothing (at 0.5 s it took about 38% of a core).
+POLL_PLAYING_S, POLL_PAUSED_S = 0.5, 5.0
+POLLED_PLAYING = scene.playing
+
+
+@st.fragment(run_every=POLL_PLAYING_S if POLLED_PLAYING else POLL_PAUSED_S)
 def player() -> None:
     """Play/pause, speed, a seek slider that follows playback, and where playback is. Light on
-    purpose (no chart): it reruns every 0.5 s, and a click waits for the rerun in progress."""
+    purpose (no chart): it reruns every 0.5 s while playing, and a click waits for the rerun in
+    progress."""
+    if scene.playing != POLLED_PLAYING:
+        # Play or pause from here or from viser: the page's run sets the other pace.
+        st.rerun(scope="app")
     if st.session_state.get(SHOWN) is None or scene.n_frames == 0:
         st.caption("The player appears once this meta-episode is recorded.")
         return

@@ -98,6 +98,14 @@ class ReplayScene:
         self.host = host
         self.port = int(self.server.get_port())
         self.server.scene.set_up_direction("+z")
+        # Lit for a browser without a GPU too: viser's default image-based light (an HDRI
+        # environment map, prefiltered in the browser) and shadow maps kept a software WebGL
+        # (SwiftShader) 30-80 s from its first frame of the arm; direct lights and a hemisphere
+        # light draw it at once (benchmarks/workbench_browser.py, the replay row).
+        self.server.scene.configure_environment_map(hdri=None)
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        self.server.scene.add_light_hemisphere("/light/sky", sky_color=(255, 255, 255),
+                                               ground_color=(120, 120, 130), intensity=1.6)
         # The page has the same controls: keep viser's panel narrow and minimised (a bar the
         # user can expand), not a third of the view.
         self.server.gui.configure_theme(control_width="small", show_logo=False,
