@@ -170,7 +170,9 @@ with view:
                        + f" · _{r.meta.get('instruction', '')}_")
         st.iframe(scene.url, height=460)
         st.caption(f"3-D scene of this browser session, served by viser at {scene.url} (drag: "
-                   "orbit; its panel, minimised at the top, has the same controls)"
+                   "orbit; its panel, minimised at the top, has the same controls; the label "
+                   "above the table follows the frame shown). Without a GPU the browser takes a "
+                   "few seconds to draw it the first time"
                    + ("; the own instruction's episode on the left, the edited one's offset "
                       "along +x on the right." if other is not None else "."))
 

@@ -320,6 +320,12 @@ def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> Non
     frame_slider(at).set_value(45).run()
     assert scene.frame == 45 and metric(at, "Rollout") == "2"
     assert metric(at, "Frame") == "45"
+    # The scene's own label moves with the frame it shows (in the same update as the arm).
+    r = scene.readout()
+    assert scene._readout.text == scene.readout_text() == (
+        f"rollout 2 · step {r['step']} · reward {r['reward']:.2f} · success {r['success']:.0f}")
+    scene.seek(3)
+    assert scene._readout.text.startswith("rollout 1 · step 3 ·")
     button(at, "Play").click().run()
     assert scene.playing
     button(at, "Pause").click().run()

@@ -121,6 +121,8 @@ class ReplayScene:
         self.other: Recording | None = None
         """The counterfactual drawn beside the recording, if any."""
         self._layers: list[_Layer] = []
+        self._readout: Any = None
+        """The scene's label of where playback is (None without a recording)."""
         self._nodes: list[Any] = []
         """Every scene node of the shown recording (removed before the next is drawn)."""
         self._gui: dict[str, Any] = {}
@@ -168,6 +170,14 @@ class ReplayScene:
                     self._nodes.append(self.server.scene.add_label(
                         f"{layer.prefix}/label", text, position=layer.label_at,
                         anchor="bottom-center"))
+            # Where playback is, drawn in the scene itself: it moves in the same update as the
+            # arm, so it is in step with what is shown (the page's readout follows by polling).
+            # Above and behind the hands, where the initial camera looks (_aim).
+            above = np.mean([layer.hand() + layer.offset for layer in self._layers], axis=0)
+            self._readout = self.server.scene.add_label(
+                "/readout", "", position=tuple(float(v) for v in above + (0.0, 0.3, 0.3)),
+                anchor="bottom-center")
+            self._nodes.append(self._readout)
             self._aim()
             self._build_gui(rec)
             self.frame = 0
@@ -244,7 +254,7 @@ class ReplayScene:
     def _clear(self) -> None:
         for h in self._nodes:
             h.remove()
-        self._nodes, self._layers = [], []
+        self._nodes, self._layers, self._readout = [], [], None
         for h in self._gui.values():
             h.remove()
         self._gui = {}
@@ -364,7 +374,18 @@ class ReplayScene:
                     h.wxyz = layer.quat[g, i]
                 for s, h in layer.site_handles:
                     h.position = layer.rec.site_xpos[g, s]
+            if self._readout is not None:
+                self._readout.text = self.readout_text()
         self._sync_gui()
+
+    def readout_text(self) -> str:
+        """One line of where playback is ("rollout 1 · step 120 · reward 4.21 · success 0"), as
+        the scene's label shows it."""
+        r = self.readout()
+        if not r:
+            return ""
+        return (f"rollout {r['rollout']} · step {r['step']} · reward {r['reward']:.2f} · "
+                f"success {r['success']:.0f}")
 
     def _play_loop(self) -> None:
         last = time.perf_counter()
