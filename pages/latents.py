@@ -70,9 +70,25 @@ if request is None:
             "(cached beside the checkpoint, so this is slow only the first time).")
     st.stop()
 
+
+def _stop() -> None:
+    # The click's rerun ends the collection in progress (at its next progress update); without
+    # the request, that rerun shows the form again. Nothing half-collected is cached.
+    st.session_state.pop(REQUEST_KEY, None)
+
+
 try:
-    with session.progress_box("Collecting z_t along the meta-episodes", lazy=True) as progress:
+    cold = not cached.latents_cached(folder, request)
+    stop_slot = st.empty()  # the button shows while the collection runs, then goes
+    if cold:
+        stop_slot.button("Stop collecting", icon=":material/stop:", key="latents-stop",
+                         on_click=_stop, help="Ends the collection; the form keeps its choices")
+    n_episodes = cached.latent_episodes(folder, request) if cold else 0
+    with session.progress_box("Collecting z_t along the meta-episodes", lazy=True,
+                              count=(n_episodes, "meta-episodes") if cold else None
+                              ) as progress:
         latent = cached.latent_set(folder, request, progress)
+    stop_slot.empty()
 except TaskSelectionError as e:
     st.error(str(e))
     st.stop()

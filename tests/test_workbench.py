@@ -181,6 +181,8 @@ def test_progress_text_estimates_the_time_left() -> None:
     assert progress_text(0.25, 12.0) == "25% (12 s, about 36 s left)"
     assert progress_text(0.01, 3.0) == "1% (3 s)"  # too early to say
     assert progress_text(1.0, 40.0) == "100% (40 s)"
+    assert progress_text(0.4, 8.0, (30, "meta-episodes")) == \
+        "30 meta-episodes, 40% (8 s, about 12 s left)"
 
 
 def test_a_typed_folder_that_is_no_checkpoint_says_why(with_checkpoint: Path, tmp_path: Path
@@ -285,6 +287,8 @@ def test_latent_page_collects_views_and_scores(with_checkpoint: Path) -> None:
     assert "instance" in hover and "rollout 1" in hover and "rollout 2" in hover
     assert local["data"]
     assert (with_checkpoint / "cache").is_dir()  # collected latents cached beside the checkpoint
+    # "Stop collecting" shows only while a collection runs (then its slot is emptied).
+    assert not any(b.label == "Stop collecting" for b in at.button)
     at.segmented_control[0].set_value("pca").run()
     no_exception(at)
     assert at.query_params["embedding"] == "pca" and at.query_params["goals"] == "2"

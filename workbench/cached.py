@@ -39,14 +39,20 @@ class LatentRequest:
     seed: int = latents.DEFAULT_VIEW["seed"]
 
 
-def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
-               ) -> latents.LatentSet:
-    """collect_latents (cached on disk beside the checkpoint), with a progress callback."""
+def latent_episodes(folder: Path, request: LatentRequest) -> int:
+    """How many meta-episodes the request runs (one per task)."""
     from cfohlr.rollout import select_tasks
     from cfohlr.tasks import load_benchmark
 
     ck = session.load(folder)
-    n = len(select_tasks(load_benchmark(ck.cfg.env), request.split, None, request.goals))
+    return len(select_tasks(load_benchmark(ck.cfg.env), request.split, None, request.goals))
+
+
+def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
+               ) -> latents.LatentSet:
+    """collect_latents (cached on disk beside the checkpoint), with a progress callback."""
+    ck = session.load(folder)
+    n = latent_episodes(folder, request)
     counted = counting(ck, n * ck.cfg.env.meta_episode_len, progress)
     return latents.collect_latents(counted, split=request.split, goals=request.goals,
                                    deterministic=request.deterministic, seed=request.seed)

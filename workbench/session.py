@@ -235,21 +235,27 @@ def no_checkpoint() -> None:
     navigation.link("training", "Go to Training")
 
 
-def progress_text(fraction: float, elapsed: float) -> str:
+def progress_text(fraction: float, elapsed: float, count: tuple[int, str] | None = None) -> str:
     """"42% (12 s, about 16 s left)": the time left at the pace so far, once 5% is done (before
-    that the pace says little)."""
+    that the pace says little). count (N, "meta-episodes"): the run is N items, named first
+    ("30 meta-episodes, 40% (...)"); not how many are done, since they may run side by side."""
     text = f"{100 * fraction:.0f}% ({elapsed:.0f} s"
     if 0.05 <= fraction < 1:
         text += f", about {elapsed * (1 - fraction) / fraction:.0f} s left"
-    return text + ")"
+    text += ")"
+    if count is not None:
+        n, unit = count
+        text = f"{n} {unit}, " + text
+    return text
 
 
 @contextlib.contextmanager
-def progress_box(label: str, lazy: bool = False) -> Iterator[Progress]:
+def progress_box(label: str, lazy: bool = False, count: tuple[int, str] | None = None
+                 ) -> Iterator[Progress]:
     """A status box with a progress bar for a long run; yields the progress callback.
 
     lazy: the box appears only when the run reports progress, so a result found in a cache
-    shows nothing.
+    shows nothing. count: (N, unit), what the run is made of (progress_text).
     """
     slot = st.empty()
     parts: dict = {}
@@ -265,7 +271,7 @@ def progress_box(label: str, lazy: bool = False) -> Iterator[Progress]:
         if "bar" not in parts:
             open_box()
         parts["bar"].progress(float(min(max(fraction, 0.0), 1.0)),
-                              text=progress_text(fraction, time.perf_counter() - t0))
+                              text=progress_text(fraction, time.perf_counter() - t0, count))
 
     if not lazy:
         open_box()
