@@ -138,8 +138,7 @@ def plan_evaluation(ck: ckpt_io.Checkpoint, *, split: str = "test", goals: int =
     seeds = [int(s) for s in seeds] or [0]
     if goals < 1:
         raise EvaluationError(f"--goals must be >= 1, got {goals}")
-    from cfohlr.rollout import TaskSelectionError, select_tasks
-    from cfohlr.tasks import load_benchmark
+    from cfohlr.tasks import TaskSelectionError, load_benchmark, select_tasks
 
     bench = load_benchmark(ck.cfg.env)
     notes: list[str] = []

@@ -33,16 +33,12 @@ from torch import Tensor
 
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.experimental import oracle
-from cfohlr.tasks import Benchmark, Sampler, StepResult, TaskSpec
+from cfohlr.tasks import Sampler, StepResult, TaskSelectionError, TaskSpec
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 
 if TYPE_CHECKING:
     from cfohlr.config import Config
     from cfohlr.models.normalization import RunningMeanStd
-
-
-class TaskSelectionError(ValueError):
-    """A task, class or split that the benchmark does not have; the message lists valid ones."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -456,64 +452,9 @@ def _seeded(seed: int | None, device: torch.device) -> Iterator[None]:
 
 
 # --------------------------------------------------------------------------------------------
-# Task selection and samplers
+# Samplers
 
 
-def select_tasks(benchmark: Benchmark, split: str, classes: Sequence[str] | None = None,
-                 goals: int | None = None) -> tuple[TaskSpec, ...]:
-    """Tasks of a split: the first `goals` instances of each class (all when None), for the
-    classes given (all of the split when None), in benchmark order."""
-    try:
-        available = benchmark.classes(split)
-    except ValueError as e:
-        raise TaskSelectionError(str(e)) from None
-    if classes is not None:
-        unknown = [c for c in classes if c not in available]
-        if unknown:
-            raise TaskSelectionError(
-                f"unknown task class(es) {unknown} for the {split} split of {benchmark.name}; "
-                f"valid: {', '.join(available)}")
-        chosen = [c for c in available if c in set(classes)]
-    else:
-        chosen = list(available)
-    if goals is not None and goals < 1:
-        raise TaskSelectionError(f"goals must be >= 1, got {goals}")
-    out = [t for t in benchmark.tasks(split)
-           if t.category in chosen and (goals is None or t.instance < goals)]
-    return tuple(out)
-
-
-def find_task(benchmark: Benchmark, task_id: str, split: str | None = None) -> TaskSpec:
-    """The task "push-v3/17" (or "test:push-v3/17"); a class name alone means instance 0.
-
-    With split None both splits are searched; an id found in both (ML1, smoke) needs a split.
-    """
-    text = task_id.strip()
-    if ":" in text:
-        split, text = text.split(":", 1)
-    name, _, inst = text.partition("/")
-    try:
-        instance = int(inst) if inst else 0
-    except ValueError:
-        raise TaskSelectionError(f"bad task id {task_id!r}: expected CLASS/INSTANCE, "
-                                 "e.g. push-v3/3") from None
-    splits = [split] if split else ["train", "test"]
-    hits = []
-    for s in splits:
-        try:
-            hits += [t for t in benchmark.tasks(s) if t.category == name and t.instance == instance]
-        except ValueError as e:
-            raise TaskSelectionError(str(e)) from None
-    if not hits:
-        valid = ", ".join(c for s in splits for c in benchmark.classes(s))
-        n = {s: sum(1 for t in benchmark.tasks(s) if t.category == name) for s in splits}
-        extra = (f" ({name} has instances 0..{max(n.values()) - 1})" if max(n.values()) else "")
-        raise TaskSelectionError(f"unknown task {task_id!r} in {benchmark.name}"
-                                 f" {'/'.join(splits)}{extra}; classes: {valid}")
-    if len(hits) > 1:
-        raise TaskSelectionError(f"task {task_id!r} is in both splits of {benchmark.name}; "
-                                 f"write train:{text} or test:{text}")
-    return hits[0]
 
 
 def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,

@@ -10,7 +10,7 @@ import streamlit as st
 
 from cfohlr.analysis import figures
 from cfohlr.evaluate import EvaluationError, evaluation_files
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 from workbench import cached, checkpoints, evaluation, session
 from workbench.exports import chart, checkpoint_name, stem, table
 

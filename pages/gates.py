@@ -4,7 +4,7 @@ edited instruction does to an episode."""
 import streamlit as st
 
 from cfohlr.analysis import figures, gates
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 from workbench import cached, checkpoints, curves, links, session
 from workbench.exports import chart, stem, table
 

@@ -4,7 +4,7 @@ from functools import partial
 
 import streamlit as st
 
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 from workbench import cached, curves, links, session
 from workbench.exports import chart, stem, table
 

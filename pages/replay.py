@@ -23,7 +23,7 @@ from cfohlr.analysis.replay import (
     RenderUnavailableError,
     video_formats,
 )
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 from workbench import cached, checkpoints, exports, links, recordings, session
 
 # (Comments, not docstrings: Streamlit's magic would print a bare string in a page script.)

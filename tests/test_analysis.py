@@ -18,8 +18,8 @@ from cfohlr.analysis.progress import read_progress
 from cfohlr.config import preset
 from cfohlr.evaluate import aggregate, evaluate_checkpoint
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import ScriptedPolicy, TaskSelectionError, expert_policy, select_tasks
-from cfohlr.tasks import Sampler, load_benchmark_by_name
+from cfohlr.rollout import ScriptedPolicy, expert_policy
+from cfohlr.tasks import Sampler, TaskSelectionError, load_benchmark_by_name, select_tasks
 
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")
 

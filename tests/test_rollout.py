@@ -9,17 +9,15 @@ import torch
 
 from cfohlr.config import preset
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import (
-    ScriptedPolicy,
+from cfohlr.rollout import ScriptedPolicy, expert_policy, open_sampler, run_batch, run_meta_episodes
+from cfohlr.tasks import (
+    Sampler,
     TaskSelectionError,
-    expert_policy,
     find_task,
-    open_sampler,
-    run_batch,
-    run_meta_episodes,
+    load_benchmark,
+    load_benchmark_by_name,
     select_tasks,
 )
-from cfohlr.tasks import Sampler, load_benchmark, load_benchmark_by_name
 
 # Meta-World's experts warn about their own gains at every step.
 pytestmark = pytest.mark.filterwarnings("ignore:Constant.s. may be too high")

@@ -41,8 +41,7 @@ class LatentRequest:
 
 def latent_episodes(folder: Path, request: LatentRequest) -> int:
     """How many meta-episodes the request runs (one per task)."""
-    from cfohlr.rollout import select_tasks
-    from cfohlr.tasks import load_benchmark
+    from cfohlr.tasks import load_benchmark, select_tasks
 
     ck = session.load(folder)
     return len(select_tasks(load_benchmark(ck.cfg.env), request.split, None, request.goals))

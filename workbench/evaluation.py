@@ -216,8 +216,7 @@ def comparison_figure(summaries_: Sequence[dict[str, Any]], split: str,
 def total_steps(ck: ckpt_io.Checkpoint, split: str, goals: int, n_seeds: int,
                 horizon: int | None = None) -> int:
     """Env steps an evaluation will take (for its progress bar)."""
-    from cfohlr.rollout import select_tasks
-    from cfohlr.tasks import load_benchmark
+    from cfohlr.tasks import load_benchmark, select_tasks
 
     bench = load_benchmark(ck.cfg.env)
     splits = ["train", "test"] if split == "both" else [split]

@@ -124,7 +124,7 @@ def _selection(ck: ckpt_io.Checkpoint, bench: Any, tasks: Sequence[str] | None,
                deterministic: bool, horizon: int | None, seed: int
                ) -> tuple[tuple[Any, ...], int, Path]:
     """The tasks a latent request selects, its horizon and its cache file."""
-    from cfohlr.rollout import TaskSelectionError, find_task, select_tasks
+    from cfohlr.tasks import TaskSelectionError, find_task, select_tasks
 
     if tasks is not None:
         specs = tuple(find_task(bench, t, split) for t in tasks)

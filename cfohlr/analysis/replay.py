@@ -389,8 +389,8 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
     "test:push-v3/3"); saved to `out` (npz) when given."""
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.language import embed_instructions
-    from cfohlr.rollout import find_task, open_sampler
-    from cfohlr.tasks import load_benchmark
+    from cfohlr.rollout import open_sampler
+    from cfohlr.tasks import find_task, load_benchmark
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))

@@ -26,8 +26,8 @@ from cfohlr.evaluate import (
     store_evaluation,
     write_eval,
 )
-from cfohlr.rollout import TaskSelectionError
 from cfohlr.ship import CARD_FILE, refresh_card
+from cfohlr.tasks import TaskSelectionError
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -8,7 +8,7 @@ import sys
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis.export import FORMATS
 from cfohlr.analysis.figure_set import collect_figure_set, write_figure_set
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ from cfohlr.analysis.latents import (
     latent_scores,
     store_default_view,
 )
-from cfohlr.rollout import TaskSelectionError
+from cfohlr.tasks import TaskSelectionError
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -8,8 +8,8 @@ import sys
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.evaluate import EVAL_FILE, EvaluationError
-from cfohlr.rollout import TaskSelectionError
 from cfohlr.ship import ShipError, ship
+from cfohlr.tasks import TaskSelectionError
 
 
 def _parser() -> argparse.ArgumentParser:

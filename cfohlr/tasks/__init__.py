@@ -14,6 +14,7 @@ from cfohlr.tasks.benchmarks import (
 from cfohlr.tasks.instructions import ALL_CLASSES, load_instructions
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 from cfohlr.tasks.sampler import ACT_DIM, OBS_DIM, Sampler, SamplerError, StepResult
+from cfohlr.tasks.selection import TaskSelectionError, find_task, select_tasks
 
 __all__ = [
     "ACT_DIM",
@@ -26,8 +27,11 @@ __all__ = [
     "Sampler",
     "SamplerError",
     "StepResult",
+    "TaskSelectionError",
     "TaskSpec",
+    "find_task",
     "load_benchmark",
     "load_benchmark_by_name",
     "load_instructions",
+    "select_tasks",
 ]
