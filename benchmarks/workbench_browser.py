@@ -6,6 +6,9 @@ timed once per round from the user's action to what the page shows:
              the Overview's first plot is drawn (first_plot_s); the browser is already open
     gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
     export   a PNG of the Overview's chart: the click -> the file downloaded
+    replay   Record (nothing cached) -> the scene's frame on the page -> the arm drawn in it
+    latents  Latent space on a shipped ML10 checkpoint: arrival -> plot (its views/), then a
+             cold request (test split) -> plot
 
     .venv/bin/python benchmarks/workbench_browser.py [--rows startup gates export] [--rounds 3]
         [--tree DIR ...] [--json FILE]
@@ -42,11 +45,13 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                  "--disable-background-networking", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader"]
-ROWS = ("startup", "gates", "export", "replay")
+ROWS = ("startup", "gates", "export", "replay", "latents")
 GATES_CHECKPOINT = "checkpoints/ml10-cfohlr-s0"
 """The checkpoints are copied to a temporary root; the URL names them by their copies' paths."""
 EDITS = ("open the drawer", "press the button from the top", "push the puck to the goal",
          "close the window", "pick up the peg and insert it")
+ALL_PLOTS_DRAWN = ("() => { const c = [...document.querySelectorAll('[data-testid=\"stPlotlyChart\"]')];"
+                   " return c.length > 1 && c.every(e => e.querySelector('.main-svg')) }")
 PLOT_DRAWN = ("() => { const c = document.querySelector('[data-testid=\"stPlotlyChart\"]');"
               " return !!(c && c.querySelector('.main-svg')) }")
 
@@ -207,6 +212,35 @@ def replay_record(tab, url: str, rounds: int) -> dict[str, list[float]]:
     return out
 
 
+def latent_views(tab, url: str, rounds: int) -> dict[str, list[float]]:
+    """Latent space on the ML10 checkpoint's copy: arriving at the page (its shipped first view
+    in views/) -> the holistic plot drawn (arrival_s); then a cold request (the test split, 3
+    per class: nothing on disk) from Collect -> its plot drawn (cold_s)."""
+    out: dict[str, list[float]] = {"first_arrival_s": [], "arrival_s": [], "cold_s": []}
+    ck = ROOTS[0] / Path(GATES_CHECKPOINT).name
+    for r in range(rounds):
+        t0 = time.perf_counter()
+        tab.goto(url + f"/?page=latents&checkpoint={ck}")
+        # The latent views (the page's first chart is the run's belief diagnostics): their
+        # scores show with them, then every chart is drawn. Without a view on disk the page
+        # waits for Collect, and this row times out.
+        tab.get_by_text("Silhouette by category").first.wait_for(timeout=120_000)
+        tab.wait_for_function(ALL_PLOTS_DRAWN, timeout=300_000)
+        # The first after the server started pays for torch, the checkpoint and the benchmark.
+        out["first_arrival_s" if r == 0 else "arrival_s"].append(time.perf_counter() - t0)
+        if r == 0:  # one cold collection (then it is cached)
+            tab.get_by_role("radiogroup", name="Tasks").get_by_text("test", exact=True).click()
+            t0 = time.perf_counter()
+            tab.get_by_role("button", name="Collect and show").click()
+            # The old view stays on the page while the new one is collected: wait for the
+            # collection's box to say it is done, then for the charts.
+            tab.get_by_text("along the meta-episodes: done in").first.wait_for(timeout=600_000)
+            _settled(tab)
+            tab.wait_for_function(ALL_PLOTS_DRAWN, timeout=300_000)
+            out["cold_s"].append(time.perf_counter() - t0)
+    return out
+
+
 def _summary(times: list[float]) -> dict[str, float]:
     return {"median": statistics.median(times), "max": max(times), "n": len(times)}
 
@@ -217,7 +251,7 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
     result: dict[str, object] = {}
     if "startup" in which:
         result["startup"] = {k: [v] for k, v in startup(browser, tmp, tree).items()}
-    if {"gates", "export", "replay"} & set(which):
+    if {"gates", "export", "replay", "latents"} & set(which):
         # Copies of the checkpoints the rows use, without their caches: nothing is recorded yet.
         roots = tmp / f"roots-{len(list(tmp.glob('roots-*')))}"
         for name in (GATES_CHECKPOINT, REPLAY_CHECKPOINT):
@@ -236,6 +270,8 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
                 result["png_export_s"] = png_exports(tab, server.url, rounds)
             if "replay" in which:
                 result["replay"] = replay_record(tab, server.url, rounds)
+            if "latents" in which:
+                result["latents"] = latent_views(tab, server.url, rounds)
             tab.close()
         finally:
             server.stop()
