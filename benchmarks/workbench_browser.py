@@ -125,11 +125,11 @@ def startup(browser, tmp: Path, tree: Path) -> dict[str, float]:
         server.stop()
 
 
-def gate_edits(tab, url: str, rounds: int) -> list[float]:
+def gate_edits(tab, url: str, roots: Path, rounds: int) -> list[float]:
     """Enter on a new instruction -> the total variation shown changes."""
     # An ML10 checkpoint: its gates differ by instruction (an ML1 one's barely do, and a TV
     # shown to 3 decimals may not change).
-    tab.goto(url + f"/?page=gates&checkpoint={ROOTS[0] / Path(GATES_CHECKPOINT).name}")
+    tab.goto(url + f"/?page=gates&checkpoint={roots / Path(GATES_CHECKPOINT).name}")
     tab.get_by_role("heading", name="Expert gates").first.wait_for()
     _settled(tab)
     box = tab.get_by_label("Instruction (press Enter to update)")
@@ -166,8 +166,6 @@ def png_exports(tab, url: str, rounds: int) -> list[float]:
 
 
 REPLAY_CHECKPOINT = "checkpoints/ml1-reach-cfohlr-s0"
-ROOTS: list[Path] = []
-"""The temporary checkpoint root of the server running the in-page rows."""
 
 
 def _red_fraction(png: bytes) -> float:
@@ -183,15 +181,14 @@ def _red_fraction(png: bytes) -> float:
     return float(red.mean())
 
 
-def replay_record(tab, url: str, rounds: int) -> dict[str, list[float]]:
+def replay_record(tab, url: str, roots: Path, rounds: int) -> dict[str, list[float]]:
     """Record on the Replay page (a fresh copy of the checkpoint, so nothing is cached) ->
     the 3-D scene's frame is on the page (canvas_s) -> the arm is drawn in it (arm_s: red
-    pixels over 1% of the frame's screenshot)."""
+    pixels over 0.5% of the frame's screenshot)."""
     out: dict[str, list[float]] = {"record_to_canvas_s": [], "record_to_arm_s": []}
     for r in range(rounds):
-        tab.goto(url + f"/?page=replay&checkpoint={ROOTS[0] / Path(REPLAY_CHECKPOINT).name}"
-                 "&split=test"
-                 f"&task=reach-v3&instance={r + 1}")
+        tab.goto(url + f"/?page=replay&checkpoint={roots / Path(REPLAY_CHECKPOINT).name}"
+                 f"&split=test&task=reach-v3&instance={r + 1}")
         tab.get_by_role("heading", name="Replay").first.wait_for()
         _settled(tab)
         record = tab.get_by_role("button", name="Record", exact=True)
@@ -212,12 +209,12 @@ def replay_record(tab, url: str, rounds: int) -> dict[str, list[float]]:
     return out
 
 
-def latent_views(tab, url: str, rounds: int) -> dict[str, list[float]]:
+def latent_views(tab, url: str, roots: Path, rounds: int) -> dict[str, list[float]]:
     """Latent space on the ML10 checkpoint's copy: arriving at the page (its shipped first view
     in views/) -> the holistic plot drawn (arrival_s); then a cold request (the test split, 3
     per class: nothing on disk) from Collect -> its plot drawn (cold_s)."""
     out: dict[str, list[float]] = {"first_arrival_s": [], "arrival_s": [], "cold_s": []}
-    ck = ROOTS[0] / Path(GATES_CHECKPOINT).name
+    ck = roots / Path(GATES_CHECKPOINT).name
     for r in range(rounds):
         t0 = time.perf_counter()
         tab.goto(url + f"/?page=latents&checkpoint={ck}")
@@ -257,7 +254,6 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
         for name in (GATES_CHECKPOINT, REPLAY_CHECKPOINT):
             shutil.copytree(ROOT / name, roots / Path(name).name,
                             ignore=shutil.ignore_patterns("cache"))
-        ROOTS[:] = [roots]
         server = Server(tmp / "streamlit.log", tree, roots)
         try:
             server.wait_healthy()
@@ -265,13 +261,13 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
                                    accept_downloads=True)
             tab.set_default_timeout(120_000)
             if "gates" in which:
-                result["gate_edit_s"] = gate_edits(tab, server.url, 4 * rounds)
+                result["gate_edit_s"] = gate_edits(tab, server.url, roots, 4 * rounds)
             if "export" in which:
                 result["png_export_s"] = png_exports(tab, server.url, rounds)
             if "replay" in which:
-                result["replay"] = replay_record(tab, server.url, rounds)
+                result["replay"] = replay_record(tab, server.url, roots, rounds)
             if "latents" in which:
-                result["latents"] = latent_views(tab, server.url, rounds)
+                result["latents"] = latent_views(tab, server.url, roots, rounds)
             tab.close()
         finally:
             server.stop()
@@ -304,7 +300,7 @@ def main() -> None:
         browser.close()
     load = os.getloadavg()[0]
     result = {"rounds": args.rounds, "load_avg": load,
-              "trees": {t: {k: _summary(v) for k, v in rows_.items()}
+              "trees": {t: {k: _summary(v) for k, v in rows_.items() if v}
                         for t, rows_ in times.items()}}
     print(f"workbench in a browser, {args.rounds} rounds, load avg {load:.1f}")
     for tree, rows_ in result["trees"].items():

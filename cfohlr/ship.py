@@ -345,12 +345,7 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
     the evaluation; latent_goals: per class for the latents (one meta-episode each).
     Raises ShipError / CheckpointError / EvaluationError with one line.
     """
-    from cfohlr.analysis.latents import (
-        CACHE_DIR,
-        collect_latents,
-        latent_scores,
-        store_default_view,
-    )
+    from cfohlr.analysis.latents import collect_latents, latent_scores, store_default_view
 
     src = ckpt_io.resolve(run)
     ckpt_io.read_meta(src)  # a clear error for a missing or incomplete checkpoint
@@ -397,10 +392,8 @@ def ship(run: str | Path, out: str | Path, *, goals: int = 40, split: str = "tes
                          "env_steps": ck.meta.get("env_steps"),
                          "scores": latent_scores(lat, "all", stride).to_dict()}
             (tmp / LATENT_FILE).write_text(json.dumps(lat_block, indent=1, sort_keys=True) + "\n")
-            # The Latent space page's first view, so the shipped checkpoint shows it on arrival
-            # (views/ travels with it; its cache/ does not).
-            store_default_view(ck, progress=progress)
-            shutil.rmtree(tmp / CACHE_DIR, ignore_errors=True)
+            # The Latent space page's first view, so the shipped checkpoint shows it on arrival.
+            store_default_view(ck, progress=progress, cache=False)
         card = write_card(ck, report, tmp, name=out.name, machine=machine or machine_description(),
                           eval_command=eval_command, latents=lat_block)
         (tmp / CARD_FILE).write_text(card)

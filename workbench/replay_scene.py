@@ -348,7 +348,9 @@ class ReplayScene:
             if event.client is not None and not self._updating_gui:
                 self.set_speed(float(self._gui["speed"].value))
 
-    def _sync_gui(self) -> None:
+    def _sync_gui(self, r: dict[str, Any] | None = None) -> None:
+        """The viser panel's widgets and readout from the playback state (r: readout(), when
+        the caller has it already)."""
         if "frame" not in self._gui:
             return
         self._updating_gui = True
@@ -356,7 +358,7 @@ class ReplayScene:
             self._gui["frame"].value = int(self.frame)
             self._gui["speed"].value = float(self.speed)
             self._gui["play"].label = "Pause" if self.playing else "Play"
-            r = self.readout()
+            r = r or self.readout()
             self._gui["readout"].content = (
                 f"rollout **{r['rollout']}**, step {r['step']}  \nreward {r['reward']:.3f}, "
                 f"success {r['success']:.0f}")
@@ -374,14 +376,15 @@ class ReplayScene:
                     h.wxyz = layer.quat[g, i]
                 for s, h in layer.site_handles:
                     h.position = layer.rec.site_xpos[g, s]
+            r = self.readout()  # once a frame, for the scene's label and the panel
             if self._readout is not None:
-                self._readout.text = self.readout_text()
-        self._sync_gui()
+                self._readout.text = self.readout_text(r)
+        self._sync_gui(r)
 
-    def readout_text(self) -> str:
+    def readout_text(self, r: dict[str, Any] | None = None) -> str:
         """One line of where playback is ("rollout 1 · step 120 · reward 4.21 · success 0"), as
-        the scene's label shows it."""
-        r = self.readout()
+        the scene's label shows it (r: readout(), when the caller has it already)."""
+        r = self.readout() if r is None else r
         if not r:
             return ""
         return (f"rollout {r['rollout']} · step {r['step']} · reward {r['reward']:.2f} · "

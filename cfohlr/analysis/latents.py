@@ -157,18 +157,14 @@ def latents_stored(ck: ckpt_io.Checkpoint, **request: Any) -> bool:
     return (Path(ck.path) / VIEWS_DIR / file.name).exists() or file.exists()
 
 
-def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Callable[[int], Any] = False
-                       ) -> Path:
-    """Collect DEFAULT_VIEW's latents (or take them from the cache) and keep a copy in
-    CHECKPOINT/views/, where a shipped checkpoint carries it. Returns the file."""
-    import shutil
-
-    collect_latents(ck, progress=progress, **DEFAULT_VIEW)
-    file = latents_cache_file(ck, **DEFAULT_VIEW)
-    dest = Path(ck.path) / VIEWS_DIR / file.name
-    if file.exists():  # else the shipped view itself answered
-        dest.parent.mkdir(exist_ok=True)
-        shutil.copyfile(file, dest)
+def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Callable[[int], Any] = False,
+                       cache: bool = True) -> Path:
+    """Collect DEFAULT_VIEW's latents (from disk when stored and `cache`) and write them to
+    CHECKPOINT/views/, where a shipped checkpoint carries them. Returns the file."""
+    dest = Path(ck.path) / VIEWS_DIR / latents_cache_file(ck, **DEFAULT_VIEW).name
+    latent = collect_latents(ck, progress=progress, cache=cache, **DEFAULT_VIEW)
+    dest.parent.mkdir(exist_ok=True)
+    latent.save(dest)
     return dest
 
 
@@ -196,17 +192,16 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     bench = load_benchmark(ck.cfg.env)
     specs, H, file = _selection(ck, bench, tasks, split, classes, goals, deterministic, horizon,
                                 seed)
-    shipped = Path(ck.path) / VIEWS_DIR / file.name
-    if cache and shipped.exists():
+    # A shipped view first, then the local cache. An old or torn cache file is dropped and
+    # recomputed; a shipped one of an older format is left as it is (collected anew into cache/).
+    for stored in ((Path(ck.path) / VIEWS_DIR / file.name, file) if cache else ()):
+        if not stored.exists():
+            continue
         try:
-            return LatentSet.load(shipped)
+            return LatentSet.load(stored)
         except (ValueError, OSError, KeyError):
-            pass  # an older format: collect anew into cache/, leave the shipped file
-    if cache and file.exists():
-        try:
-            return LatentSet.load(file)
-        except (ValueError, OSError, KeyError):
-            file.unlink(missing_ok=True)  # an old or torn cache file: recompute
+            if stored == file:
+                file.unlink(missing_ok=True)
     instr, _ = embed_instructions(ck.cfg, bench.instructions)
     bar = None
     update = progress if callable(progress) else None

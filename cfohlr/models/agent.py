@@ -74,8 +74,8 @@ class Agent(nn.Module):
 
         # Policy and critic. seen_dim: the width of the belief they read (embedded or raw).
         feat_dim = self.encoder.feat_dim
-        parts = 2 if n_components > 1 else 1
-        seen_dim = m.belief_embed_dim * parts if m.belief_embed_dim else feat_dim
+        seen_dim = (BeliefEmbedding.out_width(n_components, m.belief_embed_dim)
+                    if m.belief_embed_dim else feat_dim)
         self.experts: SkillExperts | None = None
         self.gate: InstructionGate | None = None
         self.hypernet: HyperHead | None = None

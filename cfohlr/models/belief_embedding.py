@@ -19,7 +19,12 @@ class BeliefEmbedding(nn.Module):
         self.split = 2 * latent_dim
         self.latent = nn.Linear(2 * latent_dim, width)
         self.probs = nn.Linear(n_components, width) if n_components > 1 else None
-        self.out_dim = width * (2 if self.probs is not None else 1)
+        self.out_dim = self.out_width(n_components, width)
+
+    @staticmethod
+    def out_width(n_components: int, width: int) -> int:
+        """The embedded belief's width: one `width` per part (2 parts when K_y > 1)."""
+        return width * (2 if n_components > 1 else 1)
 
     def forward(self, feat: Tensor) -> Tensor:
         """feat (..., F) in the layout of TaskEncoder.features -> (..., out_dim)."""
