@@ -202,9 +202,6 @@ def player() -> None:
     """Play/pause, speed, a seek slider that follows playback, and where playback is. Light on
     purpose (no chart): it reruns every 0.5 s while playing, and a click waits for the rerun in
     progress."""
-    if scene.playing != POLLED_PLAYING:
-        # Play or pause from here or from viser: the page's run sets the other pace.
-        st.rerun(scope="app")
     if st.session_state.get(SHOWN) is None or scene.n_frames == 0:
         st.caption("The player appears once this meta-episode is recorded.")
         return
@@ -249,8 +246,12 @@ def player() -> None:
     n = scene.n_clients()
     st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
     # The chart is drawn by the full page (not here, every 0.5 s): when playback has stopped
-    # somewhere else than its cursor, redraw the page once so the cursor moves there.
-    if not scene.playing and st.session_state.get(CHART_FRAME) != scene.frame:
+    # somewhere else than its cursor, redraw the page once so the cursor moves there. Play or
+    # pause (from here or from viser's panel) also redraws it, so the page's run sets the
+    # player's other pace; after this run has drawn the frame and the URL, not before (a full
+    # run of this page takes seconds under load, and the frame shown must not wait for it).
+    if (not scene.playing and st.session_state.get(CHART_FRAME) != scene.frame) \
+            or scene.playing != POLLED_PLAYING:
         st.rerun(scope="app")
 
 
