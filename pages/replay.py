@@ -190,18 +190,10 @@ def _speed() -> None:
     scene.set_speed(float(st.session_state["replay-speed"]))
 
 
-# The player reruns every 0.5 s while the scene plays (the readout and the slider follow it),
-# and every 5 s while it is paused, only to notice playback started from viser's own panel: a
-# paused Replay tab costs the server next to nothing (at 0.5 s it took about 38% of a core).
-POLL_PLAYING_S, POLL_PAUSED_S = 0.5, 5.0
-POLLED_PLAYING = scene.playing
-
-
-@st.fragment(run_every=POLL_PLAYING_S if POLLED_PLAYING else POLL_PAUSED_S)
+@st.fragment(run_every=0.5)
 def player() -> None:
     """Play/pause, speed, a seek slider that follows playback, and where playback is. Light on
-    purpose (no chart): it reruns every 0.5 s while playing, and a click waits for the rerun in
-    progress."""
+    purpose (no chart): it reruns every 0.5 s, and a click waits for the rerun in progress."""
     if st.session_state.get(SHOWN) is None or scene.n_frames == 0:
         st.caption("The player appears once this meta-episode is recorded.")
         return
@@ -246,12 +238,8 @@ def player() -> None:
     n = scene.n_clients()
     st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
     # The chart is drawn by the full page (not here, every 0.5 s): when playback has stopped
-    # somewhere else than its cursor, redraw the page once so the cursor moves there. Play or
-    # pause (from here or from viser's panel) also redraws it, so the page's run sets the
-    # player's other pace; after this run has drawn the frame and the URL, not before (a full
-    # run of this page takes seconds under load, and the frame shown must not wait for it).
-    if (not scene.playing and st.session_state.get(CHART_FRAME) != scene.frame) \
-            or scene.playing != POLLED_PLAYING:
+    # somewhere else than its cursor, redraw the page once so the cursor moves there.
+    if not scene.playing and st.session_state.get(CHART_FRAME) != scene.frame:
         st.rerun(scope="app")
 
 
