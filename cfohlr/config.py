@@ -14,8 +14,10 @@ from typing import Any, Literal, get_type_hints
 from cfohlr.experimental import ExperimentalConfig
 
 BenchmarkName = Literal["smoke", "ml1", "ml10", "ml45"]
-VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae"]
-VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae")
+VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm"]
+VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm")
+VIRTUAL_VARIANTS: tuple[str, ...] = ("sdvt", "ldm")
+"""The variants that also train the policy on rewards the VAE's decoder gives (cfohlr.algo.virtual)."""
 
 
 @dataclass(frozen=True)
@@ -246,8 +248,36 @@ class VAEConfig:
     transition) pair while training; off in eval mode (SDVT: dropout_rate 0.7; VariBAD and
     SDVT's VariBAD config: 0; the shipped checkpoints: 0). None = the reference config of the
     variant (`Config.decoder_dropout_rate`): 0.7 for the mixture variants (SDVT's
-    args_ml10_SDVT.py), 0 for varibad (SDVT's args_ml10_VariBAD.py); the ml1 / ml10 / ml45
-    presets."""
+    args_ml10_SDVT.py) and ldm (args_ml10_LDM.py), 0 for varibad (SDVT's
+    args_ml10_VariBAD.py); the ml1 / ml10 / ml45 presets. sdvt and ldm read 0 as None too."""
+
+
+@dataclass(frozen=True)
+class VirtualConfig:
+    """Rewards the VAE imagines (the sdvt and ldm variants only; cfohlr.algo.virtual).
+
+    sdvt (SDVT's virtual training): an iteration is virtual with a probability that grows with
+    the env steps; each env of it then gets one mixture weight w ~ Dir(running mean of q(y | h))
+    and its rewards from the reward decoder under z ~ q(z | h_t, y = w). ldm (LDM's latent
+    dynamics mixture): a share of the envs of every iteration gets rewards from the decoder under
+    a per-step mixture of the other envs' latents. Either way the env is stepped for real and
+    only real meta-episodes enter the VAE buffer."""
+
+    ratio: float | None = None
+    """sdvt: the probability that an iteration is virtual at step 0 (SDVT: 0); ldm: the share
+    of each iteration's envs that are mixture envs, rounded, at least 1 (SDVT's Meta-World LDM
+    config: 0.1). None = the variant's reference value."""
+    ratio_per_1e8: float | None = None
+    """sdvt: growth of that probability per 1e8 env steps (SDVT: 0.05 on ML10, 0.025 on ML45;
+    None = the benchmark's, ML10's on ml1 and smoke). Read by schedule "sdvt" only."""
+    schedule: Literal["sdvt", "budget"] = "sdvt"
+    """sdvt: "sdvt" = min(1, ratio + ratio_per_1e8 * env_steps / 1e8), SDVT's schedule (at this
+    project's budgets at most ~1% of iterations are virtual); "budget" = the same line stretched
+    to reach, at train.total_env_steps, the probability SDVT's reaches at the end of its own
+    budget (ML10: 0.125 at 2.5e8 steps; ML45: 0.1 at 4e8)."""
+    beta: float = 1.0
+    """ldm: extrapolation of the mixing weights, beta * Dir(1) - (beta - 1) / n over the n normal
+    envs (LDM: 1 on cheetah-vel and ant-dir, 2 on ant-goal)."""
 
 
 @dataclass(frozen=True)
@@ -277,7 +307,8 @@ class Config:
     variant: VariantName = "cfohlr"
     """cfohlr (all parts), no_c2f (MLP policy on [s, z]), no_hlc (no contrastive losses), varibad
     (Gaussian latent, no contrastive losses, MLP policy), gmvae (mixture latent, no contrastive
-    losses, MLP policy)."""
+    losses, MLP policy), sdvt (gmvae + SDVT's occupancy loss, dispersion layer and virtual
+    training), ldm (varibad + LDM's latent dynamics mixture)."""
     seed: int = 0
     """Seed of torch, numpy and the task sampling."""
     device: str = "cpu"
@@ -287,6 +318,8 @@ class Config:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    virtual: VirtualConfig = field(default_factory=VirtualConfig)
+    """Virtual rewards of the sdvt and ldm variants (any other variant refuses a change here)."""
     experimental: ExperimentalConfig = field(default_factory=ExperimentalConfig)
     """Research levers, all off by default; none is the paper's method (cfohlr/experimental/)."""
 
@@ -304,7 +337,18 @@ class Config:
     @property
     def use_mixture(self) -> bool:
         """Gaussian-mixture latent (else the single-Gaussian VariBAD latent)."""
-        return self.variant != "varibad"
+        return self.variant not in ("varibad", "ldm")
+
+    @property
+    def virtual_kind(self) -> str | None:
+        """"sdvt" or "ldm" for the variants trained on decoder rewards too, else None."""
+        return self.variant if self.variant in VIRTUAL_VARIANTS else None
+
+    @property
+    def reward_decoder_next_state(self) -> bool:
+        """The reward decoder reads s_{t+1}: vae.decoder_next_state, always for sdvt and ldm (their
+        references decode r from (z, s_{t+1}, a_t, s_t), virtual rewards included)."""
+        return self.vae.decoder_next_state or self.virtual_kind is not None
 
     @property
     def use_language(self) -> bool:
@@ -314,10 +358,16 @@ class Config:
     @property
     def decoder_dropout_rate(self) -> float:
         """vae.decoder_dropout, with None resolved to the variant's reference config: SDVT's 0.7
-        for the mixture variants, 0 for varibad (SDVT's VariBAD config has no dropout)."""
-        if self.vae.decoder_dropout is not None:
-            return self.vae.decoder_dropout
-        return SDVT_DECODER_DROPOUT if self.use_mixture else 0.0
+        for the mixture variants and ldm (args_ml10_LDM.py), 0 for varibad (SDVT's VariBAD config
+        has no dropout)."""
+        rate = self.vae.decoder_dropout
+        if rate == 0.0 and self.virtual_kind is not None:
+            # The dropout is one of SDVT's and LDM's parts (their configs tie 0.7 to the
+            # method), so the field's default 0 counts as unset for them.
+            rate = None
+        if rate is not None:
+            return rate
+        return SDVT_DECODER_DROPOUT if self.variant != "varibad" else 0.0
 
     @property
     def steps_per_iter(self) -> int:
@@ -490,6 +540,9 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "train.checkpoint_every": (1, None, False),
     "train.torch_threads": (1, None, False),
     "train.update_threads": (0, None, False),
+    "virtual.ratio": (0, 1, False),
+    "virtual.ratio_per_1e8": (0, None, False),
+    "virtual.beta": (0, None, True),
     "experimental.task_decoder.coef": (0, None, False),
     "experimental.encoder_freeze.at_env_steps": (0, None, False),
 }
@@ -622,6 +675,7 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
         if (lo, hi) != (0.0, 0.0) and not 0 < lo < hi:
             report("model.action_std_min", lo,
                    f"with action_std_max = {hi:g} needs 0 < min < max (both 0: unbounded)")
+        problems += _virtual_problems(cfg)
         if not cfg.model.decoder_hidden:
             report("model.decoder_hidden", cfg.model.decoder_hidden, "needs at least one layer")
         if (classes is not None and cfg.env.benchmark in ("ml1", "smoke")
@@ -630,6 +684,33 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
                    "not a Meta-World class (e.g. reach-v3, push-v3; all 50 are in "
                    "cfohlr/tasks/instructions.toml)")
     return problems
+
+
+def _virtual_problems(cfg: Config) -> list[str]:
+    """The virtual.* section set on a variant without virtual rewards, or a variant with them on
+    a collector that cannot give them (the ray backend, double buffering)."""
+    if cfg.virtual_kind is None:
+        changed = [k for k, v in dataclasses.asdict(cfg.virtual).items()
+                   if v != getattr(VirtualConfig(), k)]
+        return [f"virtual.{changed[0]} is set for variant {cfg.variant}: only sdvt and ldm train "
+                f"on virtual rewards (--variant sdvt or ldm, or drop --virtual.*)"] if changed else []
+    defaults = VirtualConfig()
+    foreign = (["beta"] if cfg.virtual_kind == "sdvt" else ["ratio_per_1e8", "schedule"])
+    for name in foreign:
+        if getattr(cfg.virtual, name) != getattr(defaults, name):
+            other = "ldm" if cfg.virtual_kind == "sdvt" else "sdvt"
+            return [f"virtual.{name} is {other}'s setting, not {cfg.virtual_kind}'s "
+                    f"(drop --virtual.{name.replace('_', '-')})"]
+    if cfg.virtual_kind == "ldm" and cfg.env.n_envs < 2:
+        return ["env.n_envs = 1: ldm mixes the latents of the other envs of an iteration, so it "
+                "needs at least 2 (--env.n-envs)"]
+    if cfg.env.backend == "ray":
+        return [f"env.backend = 'ray': variant {cfg.variant}'s virtual rewards need the local "
+                "collector, which steps every env in this process (--env.backend local)"]
+    if cfg.env.double_buffer:
+        return [f"env.double_buffer = True: variant {cfg.variant}'s virtual rewards are computed "
+                "with every env in one lock-step (--env.no-double-buffer)"]
+    return []
 
 
 def validate(cfg: Config, classes: tuple[str, ...] | None = None) -> Config:

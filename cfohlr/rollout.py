@@ -71,10 +71,19 @@ class AgentStep:
     """Index of this batch's first task in the caller's task list (run_meta_episodes)."""
     n_valid: int = 0
     """Envs 0..n_valid-1 hold the caller's tasks; the rest are padding (run_meta_episodes)."""
+    reward: Tensor | None = None
+    """(B, 1) raw reward the encoder read for this transition, when a reward hook replaced the
+    env's on some rows (virtual rewards); None = the env's (StepResult.reward)."""
 
 
 StepHook = Callable[[StepResult, AgentStep], None]
 """Called after every sampler step with the StepResult and the agent's outputs."""
+
+RewardHook = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
+"""Called between the env step and the encoder step: (obs (B, obs_dim) raw s_t, env_action
+(B, act_dim), next_obs (B, obs_dim) raw s_{t+1}, reward (B, 1) the env's, hidden (B, H) the
+encoder memory before the transition) -> (B, 1) the reward the encoder reads and the policy is
+trained on (the sdvt / ldm variants' virtual rewards, cfohlr.algo.virtual)."""
 
 
 @dataclass
@@ -101,10 +110,12 @@ def storage_hook(storage: MetaEpisodeStorage) -> StepHook:
     the CPU: what Trainer.collect and the ray backend's actors keep of a step."""
 
     def fill(res: StepResult, step: AgentStep) -> None:
+        env_reward = torch.from_numpy(res.reward)
+        reward = env_reward if step.reward is None else step.reward.reshape(-1).cpu()
         storage.insert(policy_obs=step.policy_obs.cpu(), prev_obs=step.obs.cpu(),
                        next_obs=torch.from_numpy(res.next_obs), actions=step.action.cpu(),
                        env_actions=step.env_action.cpu(), logps=step.logp.cpu(),
-                       values=step.value.cpu(), rewards=torch.from_numpy(res.reward),
+                       values=step.value.cpu(), rewards=reward, env_rewards=env_reward,
                        successes=torch.from_numpy(res.success), feats=step.feat.cpu(),
                        rollout_done=torch.from_numpy(res.rollout_done).float())
 
@@ -181,7 +192,8 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
               record_feats: bool = False, on_step: StepHook | None = None,
               on_reset: Callable[[np.ndarray], None] | None = None,
               task_offset: int = 0, n_valid: int | None = None,
-              noise_generator: torch.Generator | None = None) -> BatchResult:
+              noise_generator: torch.Generator | None = None,
+              reward_fn: RewardHook | None = None) -> BatchResult:
     """One meta-episode of `agent` on the sampler's envs, one task each (len n_envs).
 
     instr (B, D) or None (variants without a language gate); obs_rms normalises the policy's
@@ -189,6 +201,8 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     after every step. The trainer's collect loop is this loop with an on_step that fills storage.
     noise_generator: draw the policy noise from it (one (B, act_dim) draw per step) instead of
     torch's global RNG, e.g. while another thread trains on the global one.
+    reward_fn: replaces the reward the encoder reads (and the hook's AgentStep.reward) after each
+    env step (virtual rewards); the stats keep the env's. Lock-step samplers only.
     """
     device = _device_of(agent)
     B = sampler.n_envs
@@ -212,6 +226,9 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     stats = MetaEpisodeStats(B, sampler.n_roll)
     draw = _noise_source(agent, B, deterministic, noise_generator, device)
     if sampler.n_groups > 1:
+        if reward_fn is not None:
+            raise ValueError("a reward hook needs every env in one lock-step: a sampler without "
+                             "double buffering (env.double_buffer off)")
         return _run_grouped(agent, sampler, tuple(tasks), instr, obs_rms, obs, feat, hidden, feats,
                             stats, deterministic, on_step, task_offset,
                             B if n_valid is None else n_valid, draw)
@@ -227,12 +244,15 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
         stats.add(res)
         next_obs = torch.from_numpy(res.next_obs).to(device)
         reward = torch.from_numpy(res.reward).to(device).unsqueeze(-1)
+        if reward_fn is not None:
+            reward = reward_fn(obs, env_action, next_obs, reward, hidden)
         next_feat, hidden = agent.encoder_step(next_obs, env_action, reward, hidden)
         if feats is not None:
             feats[t + 1] = next_feat.cpu()
         if on_step is not None:
             on_step(res, AgentStep(t, obs, policy_obs, feat, action, env_action, logp, value,
-                                   next_feat, task_offset, B if n_valid is None else n_valid))
+                                   next_feat, task_offset, B if n_valid is None else n_valid,
+                                   None if reward_fn is None else reward))
         feat = next_feat
         obs = torch.from_numpy(res.obs).to(device)
     assert res is not None  # T >= 1 (the sampler checks horizon and n_roll)

@@ -193,6 +193,48 @@ def gate_text(cfg: Any) -> str:
     return f"alpha = softmax({s:g} x W e(instruction)) over {cfg.model.n_experts} experts ({form})"
 
 
+def virtual_text(cfg: Any, folder: Path | None = None) -> str:
+    """How the sdvt / ldm variant's virtual rewards were given, in words, from a Config (the
+    card's row), with the share of virtual env steps of the run's progress.csv in `folder`."""
+    from cfohlr.algo import virtual
+
+    if cfg.virtual_kind == "sdvt":
+        r0 = cfg.virtual.ratio or 0.0
+        slope = virtual.sdvt_ratio_per_1e8(cfg)
+        if cfg.virtual.schedule == "sdvt":
+            when = (f"SDVT's schedule: an iteration is virtual with p = {r0:g} + {slope:g} x env "
+                    "steps / 1e8")
+        else:
+            final = virtual.sdvt_probability(cfg, cfg.train.total_env_steps)
+            when = (f"budget-scaled schedule: an iteration is virtual with p rising linearly "
+                    f"from {r0:g} to {final:g} at {cfg.train.total_env_steps:,} env steps (SDVT's "
+                    "final ratio at this run's budget, `--virtual.schedule budget`)")
+        text = (f"{when}; w ~ Dir(running mean of q(y | h)) per env; occupancy loss ('exp') x "
+                f"1, dispersion layer x 10, decoder dropout {cfg.decoder_dropout_rate:g}")
+    else:
+        text = (f"LDM's latent mixture: {virtual.ldm_mixture_count(cfg)} of {cfg.env.n_envs} "
+                f"envs per iteration, beta {cfg.virtual.beta:g}, decoder dropout "
+                f"{cfg.decoder_dropout_rate:g}")
+    frac = _mean_column(folder, "virtual/frac") if folder is not None else None
+    if frac is not None:
+        text += f"; {100 * frac:.1f}% of the env steps trained on were virtual"
+    return text
+
+
+def _mean_column(folder: Path, column: str) -> float | None:
+    """The mean of a progress.csv column (None without the file or the column)."""
+    import csv
+    import math
+
+    file = folder / "progress.csv"
+    if not file.exists():
+        return None
+    with open(file, newline="") as fh:
+        values = [float(r[column]) for r in csv.DictReader(fh) if r.get(column) not in (None, "")]
+    values = [v for v in values if math.isfinite(v)]
+    return sum(values) / len(values) if values else None
+
+
 def _last_progress(folder: Path) -> dict[str, str]:
     import csv
 
@@ -233,6 +275,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
         f"| VAE objective | {objective_text(cfg)} |",
         *([f"| expert gate | {gate_text(cfg)} |"] if cfg.use_c2f else []),
+        *([f"| virtual rewards | {virtual_text(cfg, folder)} |"] if cfg.virtual_kind else []),
         *[f"| {field} | {text} |" for field, text in experimental.card_rows(cfg.experimental)],
         f"| training time | {wall_text} |",
         f"| device | {meta.get('device', 'unknown')} |",

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.algo import virtual
 from cfohlr.algo.belief_diagnostics import GoalReadout, belief_metrics, gate_metrics
 from cfohlr.algo.gae import compute_gae
 from cfohlr.algo.ppo import PPOBatch, ppo_update
@@ -42,6 +43,7 @@ from cfohlr.config import Config, ConfigError, to_dict, validate
 from cfohlr.experimental import LEVERS, encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
+from cfohlr.models.normalization import RunningMeanStd
 from cfohlr.rollout import run_batch, storage_hook
 from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
@@ -125,6 +127,16 @@ class Collected:
     storage: MetaEpisodeStorage
     instr: torch.Tensor
     last_value: torch.Tensor
+    plan: virtual.VirtualPlan | None = None
+    """sdvt / ldm: which envs got virtual rewards this iteration (None: every env was real)."""
+
+    @property
+    def real(self) -> torch.Tensor:
+        """(B,) bool: the envs whose rewards were the env's."""
+        B = self.storage.rewards.shape[1]
+        if self.plan is None:
+            return torch.ones(B, dtype=torch.bool)
+        return torch.from_numpy(~self.plan.mask)
 
 
 @dataclasses.dataclass
@@ -233,6 +245,12 @@ class Trainer:
         self.task_sampler = TaskSampler(self.benchmark.train_tasks, cfg.env.n_envs,
                                         cfg.env.instances_per_category, cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)
+        # sdvt / ldm: the plan of each iteration's virtual envs (its own stream, so that the
+        # task draws are those of the variant they extend) and, for sdvt, the running mean of
+        # q(y | h) over real iterations that its Dirichlet draws centre on.
+        self.virtual_rng = np.random.default_rng([cfg.seed, 0x5D7]) if cfg.virtual_kind else None
+        self.task_probs = (RunningMeanStd((self.n_components,)) if cfg.virtual_kind == "sdvt"
+                           else None)
         # train.overlap_vae: the VAE update runs in a thread (on torch's global RNG and its own
         # buffer draws) while the main thread updates the policy (self.generator) and collects
         # with `acting`, a copy of the agent whose policy noise has its own stream.
@@ -283,12 +301,12 @@ class Trainer:
             # Updates run while the env workers idle, so they may use every core.
             torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
             vae_metrics = self.update_vae(batch, encoder_frozen)
-        rewards = self.policy_rewards(batch.storage)
+        rewards = self.policy_rewards(batch.storage, batch.real)
         advantages, returns = compute_gae(rewards, batch.storage.values, batch.last_value,
                                           self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
         lr = self.ppo_lr()
         ppo_metrics = self.update_policy(batch, advantages, returns, lr)
-        self.update_statistics(batch.storage, encoder_frozen)
+        self.update_statistics(batch.storage, encoder_frozen, batch.real)
         elapsed = time.perf_counter() - t0
         self.state.iteration += 1
         self.state.env_steps += batch.storage.rewards.numel()
@@ -332,6 +350,7 @@ class Trainer:
         cfg, dev, agent = self.cfg, self.device, self.acting
         instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
         obs_rms = self.obs_rms if cfg.ppo.norm_obs else None
+        plan = None
         if self.remote is not None:
             # Ray actors run the same loop on their envs with this iteration's weights.
             storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr,
@@ -340,32 +359,63 @@ class Trainer:
             storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
                                                self.sampler.obs_dim, self.sampler.act_dim,
                                                agent.latent_feat_dim)
+            plan = self.plan_virtual()
+            reward_fn = (None if plan is None
+                         else virtual.reward_hook(agent, plan, cfg.decoder_dropout_rate))
             out = run_batch(agent, self.sampler, tasks, instr, obs_rms,
-                            on_step=storage_hook(storage), noise_generator=self.noise_generator)
+                            on_step=storage_hook(storage), noise_generator=self.noise_generator,
+                            reward_fn=reward_fn)
             final_obs, final_feat = out.final_obs.to(dev), out.final_feat
         final_obs = obs_rms.normalize(final_obs) if obs_rms is not None else final_obs
         last_value = agent.value(final_obs, final_feat, instr).cpu()
-        return Collected(tasks, storage, instr.cpu(), last_value)
+        return Collected(tasks, storage, instr.cpu(), last_value, plan)
+
+    def plan_virtual(self) -> virtual.VirtualPlan | None:
+        """sdvt / ldm: draw this iteration's virtual envs (None for the other variants). sdvt's
+        first iterations stay real until the VAE buffer holds a meta-episode to train on."""
+        cfg = self.cfg
+        if self.virtual_rng is None:
+            return None
+        if cfg.virtual_kind == "sdvt":
+            assert self.task_probs is not None
+            p = virtual.sdvt_probability(cfg, self.state.env_steps)
+            return virtual.sdvt_plan(self.virtual_rng, p, self.task_probs.mean.numpy(),
+                                     cfg.env.n_envs, allowed=len(self.vae_buffer) > 0)
+        return virtual.ldm_plan(self.virtual_rng, cfg.env.n_envs, virtual.ldm_mixture_count(cfg),
+                                cfg.model.latent_dim, cfg.virtual.beta)
 
     def update_vae(self, batch: Collected, encoder_frozen: bool) -> dict[str, float]:
         """Add the batch to the VAE buffer and take the VAE's gradient steps (frozen: only
         measure the losses on one batch, so the curves go on)."""
-        tasks = batch.tasks
-        category = torch.tensor([t.category_index for t in tasks])
-        task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
-        task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks])
-                     if self.agent.task_decoder is not None else None)
-        s = batch.storage
-        self.vae_buffer.add(s.prev_obs, s.env_actions, s.rewards, s.next_obs, s.rollout_done,
-                            category, task_id, task_goal)
+        real = batch.real  # virtual meta-episodes never enter the buffer (SDVT, LDM)
+        tasks = [t for t, r in zip(batch.tasks, real.tolist(), strict=True) if r]
+        if tasks:
+            category = torch.tensor([t.category_index for t in tasks])
+            task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
+            task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks])
+                         if self.agent.task_decoder is not None else None)
+            s = batch.storage
+            self.vae_buffer.add(s.prev_obs[:, real], s.env_actions[:, real], s.env_rewards[:, real],
+                                s.next_obs[:, real], s.rollout_done[:, real], category, task_id,
+                                task_goal)
         return vae_update(self.agent, self.vae_opt, self.vae_buffer, self.cfg,
                           generator=self.vae_generator, device=self.device, train=not encoder_frozen)
 
-    def policy_rewards(self, storage: MetaEpisodeStorage) -> torch.Tensor:
-        """(T, B) rewards PPO trains on: the env's, scaled by the running return std."""
-        if self.cfg.ppo.norm_reward:
+    def policy_rewards(self, storage: MetaEpisodeStorage, real: torch.Tensor | None = None
+                       ) -> torch.Tensor:
+        """(T, B) rewards PPO trains on: the agent's (the env's, or the decoder's on virtual
+        rows), scaled by the running return std. Only real rows (`real` (B,) bool, default all)
+        update that std; virtual ones are scaled by it as it stands (SDVT)."""
+        if not self.cfg.ppo.norm_reward:
+            return storage.rewards
+        if real is None or bool(real.all()):
             return self.reward_scaler.scale_meta_episode(storage.rewards)
-        return storage.rewards
+        out = torch.empty_like(storage.rewards)
+        if bool(real.any()):
+            out[:, real] = self.reward_scaler.scale_meta_episode(storage.rewards[:, real])
+        out[:, ~real] = self.reward_scaler.scale_meta_episode(storage.rewards[:, ~real],
+                                                              update=False)
+        return out
 
     def ppo_lr(self) -> float:
         """The PPO learning rate for the iteration that starts at self.state.env_steps."""
@@ -391,12 +441,20 @@ class Trainer:
         self.agent.train()
         return ppo_update(self.agent, self.ppo_opt, flat, self.cfg.ppo, generator=self.generator)
 
-    def update_statistics(self, storage: MetaEpisodeStorage, encoder_frozen: bool) -> None:
+    def update_statistics(self, storage: MetaEpisodeStorage, encoder_frozen: bool,
+                          real: torch.Tensor | None = None) -> None:
         """Fold this iteration into the normalisers, after the updates: the policy acted on the
-        old statistics during it."""
+        old statistics during it. sdvt: the real rows' q(y | h) into the running mean its
+        virtual tasks are drawn around."""
         if self.cfg.ppo.norm_obs:
             self.obs_rms.update(storage.prev_obs)
         self.agent.update_belief_stats(storage.feats)
+        if self.task_probs is not None and (real is None or bool(real.any())):
+            rows = storage.feats if real is None else storage.feats[:, real]
+            L = self.agent.latent_dim
+            probs = (rows[..., 2 * L:] if self.agent.n_components > 1
+                     else torch.ones(*rows.shape[:-1], 1))
+            self.task_probs.update(probs)
 
     def progress_row(self, batch: Collected, elapsed: float, t_collect: float, lr: float,
                      ppo_metrics: dict[str, float], vae_metrics: dict[str, float]
@@ -404,8 +462,10 @@ class Trainer:
         """One progress.csv row: budget, speed, success and return per rollout, losses."""
         s, n_roll, H = batch.storage, self.cfg.env.n_roll, self.cfg.env.horizon
         T, B = s.rewards.shape
-        succ = s.successes.reshape(n_roll, H, B).amax(1)  # (n_roll, B): any step succeeded
-        ret = s.rewards.reshape(n_roll, H, B).sum(1)
+        # Success and return of the real envs only (NaN when every env was virtual).
+        real = batch.real
+        succ = s.successes[:, real].reshape(n_roll, H, -1).amax(1)  # (n_roll, B'): any step succeeded
+        ret = s.env_rewards[:, real].reshape(n_roll, H, -1).sum(1)
         row: dict[str, float] = {"iteration": self.state.iteration, "env_steps": self.state.env_steps,
                                  "wall_time_s": round(self.state.wall_time_s, 2),
                                  "steps_per_s": T * B / elapsed, "collect_steps_per_s": T * B / t_collect}
@@ -427,9 +487,13 @@ class Trainer:
             row |= gate_metrics(by_class)
         row |= belief_metrics(s.feats, self.agent.latent_dim, H)
         if self.goal_readout is not None:
-            self.goal_readout.add(s.feats[min(H, T - 1), :, :self.agent.latent_dim],
-                                  torch.stack([self.goal_of[t.task_id] for t in batch.tasks]))
+            if bool(real.any()):  # a virtual env's belief is of the imagined task, not its goal
+                rows = [t for t, r in zip(batch.tasks, real.tolist(), strict=True) if r]
+                self.goal_readout.add(s.feats[min(H, T - 1), real, :self.agent.latent_dim],
+                                      torch.stack([self.goal_of[t.task_id] for t in rows]))
             row["belief/goal_readout_m"] = self.goal_readout.error_m()
+        if self.cfg.virtual_kind is not None:
+            row |= virtual_metrics(batch)
         return row
 
     # ---------------------------------------------------------------- loop, logging, saving
@@ -502,9 +566,13 @@ class Trainer:
         """Raise TrainingDiverged naming the first quantity that is NaN or inf after this iteration:
         a loss (in update order: VAE, then PPO), another progress value (e.g. action_std, the exp of
         a huge log-std) but the diagnostics, or a weight. Nothing of the iteration is written yet."""
-        # Diagnostics (belief/*, gate/*) may be NaN by design, e.g. a read-out with one goal held.
+        # Diagnostics (belief/*, gate/*, virtual/*) may be NaN by design, e.g. a read-out with
+        # one goal held; so may success and return in an iteration whose every env was virtual.
+        exempt = ("vae/", "ppo/", "belief/", "gate/", "virtual/")
+        if row.get("virtual/frac") == 1.0:
+            exempt += ("success_", "return_")
         order = ([k for k in row if k.startswith("vae/")] + [k for k in row if k.startswith("ppo/")]
-                 + [k for k in row if not k.startswith(("vae/", "ppo/", "belief/", "gate/"))])
+                 + [k for k in row if not k.startswith(exempt)])
         bad = next((f"{k} = {row[k]}" for k in order if not math.isfinite(row[k])), None)
         if bad is None:
             for prefix, module in (("agent.", self.agent), ("obs_rms.", self.obs_rms),
@@ -555,11 +623,15 @@ class Trainer:
                 "device": self.cfg.device, "versions": ckpt_io.versions(),
                 "git_commit": ckpt_io.git_commit(),
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
+        if self.virtual_rng is not None:
+            meta["virtual_rng"] = self.virtual_rng.bit_generator.state
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
         if self.overlap:
             optim["vae_generator"] = self.vae_generator.get_state()
             optim["noise_generator"] = self.noise_generator.get_state()
+        if self.task_probs is not None:
+            optim["task_probs"] = dict(self.task_probs.state_dict())
         readout = self.goal_readout
         if readout is not None and readout.pairs:  # the goal read-out's FIFO, so resume goes on alike
             optim["goal_readout"] = {
@@ -593,6 +665,9 @@ class Trainer:
             if self.overlap and "vae_generator" in ck.optim_state:
                 self.vae_generator.set_state(ck.optim_state["vae_generator"].cpu())
                 self.noise_generator.set_state(ck.optim_state["noise_generator"].cpu())
+            if self.task_probs is not None and "task_probs" in ck.optim_state:
+                self.task_probs.load_state_dict(
+                    {k: v.cpu() for k, v in ck.optim_state["task_probs"].items()})
             held = ck.optim_state.get("goal_readout")
             if held is not None and (readout := self.goal_readout) is not None:
                 for m, g in zip(held["means"].cpu().numpy(), held["goals"].cpu().numpy(), strict=True):
@@ -600,6 +675,8 @@ class Trainer:
         if ck.resume_tensors:
             self.vae_buffer.load_state_tensors(ck.resume_tensors)
         self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
+        if self.virtual_rng is not None and "virtual_rng" in ck.meta:
+            self.virtual_rng.bit_generator.state = ck.meta["virtual_rng"]
         self.state = TrainState(iteration=int(ck.meta["iteration"]), env_steps=int(ck.meta["env_steps"]),
                                 wall_time_s=float(ck.meta["wall_time_s"]))
         self.saved_iteration = self.state.iteration
@@ -612,6 +689,21 @@ class Trainer:
         if not self.quiet:
             print(f"resumed {self.out} at iteration {self.state.iteration}, "
                   f"{self.state.env_steps} env steps")
+
+
+def virtual_metrics(batch: Collected) -> dict[str, float]:
+    """The progress columns of the sdvt / ldm variants: virtual/frac (share of the iteration's
+    envs that were virtual), virtual/p (sdvt: the schedule's probability; ldm: the share of
+    mixture envs), virtual/reward_mean (the mean decoder reward a virtual env got, NaN when
+    none) and virtual/env_reward_mean (the env's own reward on those rows, NaN when none)."""
+    plan, s = batch.plan, batch.storage
+    mask = torch.zeros(s.rewards.shape[1], dtype=torch.bool) if plan is None \
+        else torch.from_numpy(plan.mask)
+    nan = float("nan")
+    return {"virtual/frac": float(mask.float().mean()),
+            "virtual/p": nan if plan is None else float(plan.probability),
+            "virtual/reward_mean": float(s.rewards[:, mask].mean()) if mask.any() else nan,
+            "virtual/env_reward_mean": float(s.env_rewards[:, mask].mean()) if mask.any() else nan}
 
 
 def _config_diff(a: Config, b: Config) -> list[str]:

@@ -64,6 +64,15 @@ with left:
                 "or its first iteration is still running).")
     else:
         chart(fig, stem(folder, "learning_curves"), key="overview-curves")
+    virtual_fig = curves.diagnostics(folder, "virtual")
+    if virtual_fig is not None:
+        with st.expander("Virtual rewards during training"):
+            st.caption("Per iteration: the share of envs whose rewards came from the reward "
+                       "decoder (sdvt: the whole iteration, with the schedule's probability p; "
+                       "ldm: the mixture envs), the mean decoder reward they got and the env's "
+                       "own reward on the same steps. Success and return above are the real "
+                       "envs' only.")
+            chart(virtual_fig, stem(folder, "virtual_rewards"), key="overview-virtual")
 with right:
     st.subheader("Evaluation")
     if card.evaluation is None:

@@ -83,8 +83,9 @@ def test_variant_builds_acts_and_trains(variant: str) -> None:
 
     loss, metrics = vae_loss(agent, make_batch(), cfg)
     loss.backward()
+    sdvt_terms = {"occupancy", "dispersion"} if variant == "sdvt" else set()
     assert set(metrics) == {"reward_loss", "reward_mse", "state_loss", "kl_z", "kl_y", "elbo", "hcr",
-                            "lcr", "total"}
+                            "lcr", "total"} | sdvt_terms
     assert all(math.isfinite(x) for x in metrics.values())
     assert metrics["total"] == pytest.approx(float(loss.detach()))
     assert all(p.grad is not None for p in agent.encoder.parameters())
@@ -231,8 +232,8 @@ def test_elbo_matches_a_hand_computation_in_varibads_convention(kl_to: str) -> N
     agent = Agent(cfg, OBS, ACT, INSTR, 1)
     batch = make_batch(t=3, category=(0, 1), task=(0, 1))
     drawn = []
-    sample = agent.encoder.sample
-    agent.encoder.sample = lambda post: drawn.append(sample(post)) or drawn[-1]
+    sample = agent.encoder.sample_with_y
+    agent.encoder.sample_with_y = lambda post: drawn.append(sample(post)[0]) or (drawn[-1], None)
     loss, metrics = vae_loss(agent, batch, cfg)
     (z,) = drawn                                                        # (T + 1, B, L)
     with torch.no_grad():
@@ -720,8 +721,8 @@ def test_task_loss_matches_a_hand_computation() -> None:
     batch = _with_goals(make_batch(t=6))
     agent.task_decoder.set_goal_stats(batch.task_goal)
     drawn = []
-    sample = agent.encoder.sample
-    agent.encoder.sample = lambda post: drawn.append(sample(post)) or drawn[-1]
+    sample = agent.encoder.sample_with_y
+    agent.encoder.sample_with_y = lambda post: drawn.append(sample(post)[0]) or (drawn[-1], None)
     loss, metrics = vae_loss(agent, batch, cfg)
     (z,) = drawn                                                   # (M, B, L)
     with torch.no_grad():

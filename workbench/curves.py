@@ -84,7 +84,7 @@ def _diagnostics(path: str, mtime: float, kind: str) -> go.Figure | None:
 
 
 def diagnostics(folder: Path, kind: str) -> go.Figure | None:
-    """The run's belief ("belief") or gate ("gate") diagnostics over training
+    """The run's belief ("belief"), gate ("gate") or virtual-reward ("virtual") diagnostics over training
     (figures.diagnostics_figure); None without progress rows or without those columns."""
     file = progress_file(folder)
     return None if file is None else _diagnostics(str(file), file.stat().st_mtime, kind)

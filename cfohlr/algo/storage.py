@@ -24,7 +24,8 @@ class MetaEpisodeStorage:
     env_actions: torch.Tensor  # (T, B, act_dim) clipped to [-1, 1] (what the env received)
     logps: torch.Tensor  # (T, B)
     values: torch.Tensor  # (T, B)
-    rewards: torch.Tensor  # (T, B) raw env rewards
+    rewards: torch.Tensor  # (T, B) raw rewards the agent got: the env's, or the decoder's on virtual rows
+    env_rewards: torch.Tensor  # (T, B) raw env rewards (metrics; equal to rewards on real rows)
     successes: torch.Tensor  # (T, B)
     rollout_done: torch.Tensor  # (T, B)
     feats: torch.Tensor  # (T, B, F)
@@ -36,7 +37,8 @@ class MetaEpisodeStorage:
         return cls(
             policy_obs=z(T, B, obs_dim), prev_obs=z(T, B, obs_dim), next_obs=z(T, B, obs_dim),
             actions=z(T, B, act_dim), env_actions=z(T, B, act_dim), logps=z(T, B), values=z(T, B),
-            rewards=z(T, B), successes=z(T, B), rollout_done=z(T, B), feats=z(T, B, feat_dim),
+            rewards=z(T, B), env_rewards=z(T, B), successes=z(T, B), rollout_done=z(T, B),
+            feats=z(T, B, feat_dim),
         )
 
     def insert(self, **tensors: torch.Tensor) -> None:

@@ -72,7 +72,8 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     mode only); a reward decoder built with next_state reads s_{t+1} as well.
     hcr, lcr on the posterior means at the sampled t >= 1 (t = 0 is the same for every task).
     loss = elbo [+ lambda_hcr * hcr + lambda_lcr * lcr if cfg.use_hlc] [+ the experimental task
-    decoder's loss]. hcr and lcr are always reported (without gradient when use_hlc is False).
+    decoder's loss] [sdvt: + SDVT_OCCUPANCY_COEF * occupancy_loss(y) + SDVT_DISPERSION_COEF *
+    dispersion_loss(h_hat, h), the reward decoder then reading h_hat = agent.reward_latent(z)]. hcr and lcr are always reported (without gradient when use_hlc is False).
     Metrics also hold reward_mse, the reward error per decoded transition. Returns (loss,
     metrics of floats).
     """
@@ -90,12 +91,13 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     post = enc.posterior(hs[t_idx])                                              # (M, B, ...)
     kl_z, kl_y = _kl_terms(agent, hs, t_idx, post, vae_cfg.kl_to)               # (M, B) each
 
-    z = enc.sample(post)                                                         # (M, B, L)
+    z, y = enc.sample_with_y(post)                                               # (M, B, L), (M, B, K)
     n_dec = min(vae_cfg.decode_timesteps, n_steps)
     d_idx = torch.rand(n_lat, n_steps, device=device).topk(n_dec, dim=1).indices  # (M, D)
     drop = cfg.decoder_dropout_rate  # None in the presets: the variant's reference
+    z_reward = agent.reward_latent(z)  # sdvt: the dispersion layer's h_hat (M, B, H)
     r_hat = agent.reward_decoder.decode_pairs(
-        z, batch.prev_obs, batch.actions, d_idx, dropout=drop,
+        z_reward, batch.prev_obs, batch.actions, d_idx, dropout=drop,
         next_obs=batch.next_obs if agent.reward_decoder.next_state else None)
     r_err = (r_hat - batch.rewards[d_idx]).pow(2).sum(-1)                        # (M, D, B)
     s_err = None
@@ -136,6 +138,11 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     metrics = {"reward_loss": reward_loss.mean(), "reward_mse": r_err.mean(),
                "state_loss": state_loss.mean(), "kl_z": kl_z.mean(), "kl_y": kl_y.mean(),
                "elbo": elbo, "hcr": hcr, "lcr": lcr}
+    if cfg.variant == "sdvt":
+        occupancy = occupancy_loss(y)
+        dispersion = dispersion_loss(z_reward, hs[t_idx])
+        loss = loss + SDVT_OCCUPANCY_COEF * occupancy + SDVT_DISPERSION_COEF * dispersion
+        metrics |= {"occupancy": occupancy, "dispersion": dispersion}
     if agent.task_decoder is not None:
         if batch.task_goal is None:
             raise ValueError("the agent has a task decoder: the VAE batch needs task_goal (B, 3)")
@@ -144,6 +151,34 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
         metrics |= task_metrics
     metrics["total"] = loss
     return loss, {k: float(v.detach()) for k, v in metrics.items()}
+
+
+SDVT_OCCUPANCY_COEF = 1.0
+"""SDVT's occ_loss_coeff (args_ml10_SDVT.py), with occ_loss_type 'exp' (occupancy_loss)."""
+SDVT_DISPERSION_COEF = 10.0
+"""SDVT's weight of the dispersion (extrapolation) loss (vae_mixture_ext.py, total loss)."""
+
+
+def occupancy_coefficients(n_components: int) -> Tensor:
+    """SDVT's 'exp' occupancy costs c_k = ln K * e^k / e^K for k = 1..K: (K,). The last component
+    costs ln K (the size of the categorical KL's range), earlier ones exponentially less."""
+    k = torch.arange(1, n_components + 1, dtype=torch.float64)
+    return (torch.log(torch.tensor(float(n_components))) * torch.exp(k - n_components)).float()
+
+
+def occupancy_loss(y: Tensor) -> Tensor:
+    """SDVT's occupancy regulariser: mean over the leading dims of sum_k c_k y_k, y (..., K) the
+    component draws of the ELBO's samples -> scalar. It makes high-index components costly, so
+    the ones not needed fall out of use (SDVT, vae_mixture_ext.py occupancy_loss)."""
+    c = occupancy_coefficients(y.shape[-1]).to(y)
+    return (y * c).sum(-1).mean()
+
+
+def dispersion_loss(h_hat: Tensor, hidden: Tensor) -> Tensor:
+    """SDVT's dispersion (extrapolation) loss: mean over every element of (h_hat - h)^2, h_hat
+    (..., H) the dispersion layer's output for the sampled z, hidden (..., H) the GRU states
+    they were inferred from, detached (the target teaches the layer, not the encoder)."""
+    return (h_hat - hidden.detach()).pow(2).mean()
 
 
 def reference_reduction(convention: str, r_err: Tensor, s_err: Tensor | None, kl: Tensor
@@ -265,7 +300,7 @@ def vae_update(agent: Agent, optimizer: torch.optim.Optimizer, buffer: VAEBuffer
 
 
 VAE_CLIP_PARTS: tuple[str, ...] = ("encoder", "latent_prior", "reward_decoder", "state_decoder",
-                                   "task_decoder")
+                                   "task_decoder", "dispersion")
 """The VAE parts whose gradient norms vae.grad_clip clips, each on its own (VariBAD and SDVT clip
 the encoder and each decoder separately)."""
 

@@ -69,6 +69,9 @@ def learning_curves_figure(runs: Mapping[str, Mapping[str, np.ndarray]],
                 if metric not in cols:
                     continue
                 y, xs = cols[metric], cols[x]
+                # NaN: no measurement that iteration (e.g. success when every env was virtual).
+                keep = np.isfinite(y)
+                y, xs = y[keep], xs[keep]
                 if smooth > 1 and len(y) >= smooth:
                     y = np.convolve(y, np.ones(smooth) / smooth, mode="valid")
                     xs = xs[smooth - 1:]
@@ -86,8 +89,11 @@ DIAGNOSTICS = {
                "belief/kl_dim"),
     "gate": ("Expert gates over training (train classes' instructions)",
              (("gate/entropy_mean",), ("gate/tv_mean",)), "gate/usage"),
+    "virtual": ("Virtual rewards over training (sdvt, ldm)",
+                (("virtual/frac", "virtual/p"), ("virtual/reward_mean", "virtual/env_reward_mean")),
+                None),
 }
-"""kind -> (title, fixed panels, prefix of the per-dimension / per-expert panel)."""
+"""kind -> (title, fixed panels, prefix of the per-dimension / per-expert panel or None)."""
 
 
 def diagnostics_figure(progress: Mapping[str, np.ndarray], kind: str, smooth: int = 1
@@ -97,8 +103,9 @@ def diagnostics_figure(progress: Mapping[str, np.ndarray], kind: str, smooth: in
     logged none of them (checkpoints trained before they existed)."""
     title, fixed, prefix = DIAGNOSTICS[kind]
     panels = [[c for c in group if c in progress] for group in fixed]
-    per = sorted((c for c in progress if c.startswith(prefix)),
-                 key=lambda c: int(c[len(prefix):]) if c[len(prefix):].isdigit() else 0)
+    per = [] if prefix is None else sorted(
+        (c for c in progress if c.startswith(prefix)),
+        key=lambda c: int(c[len(prefix):]) if c[len(prefix):].isdigit() else 0)
     panels = [p for p in [*panels, per] if p]
     if not panels:
         return None

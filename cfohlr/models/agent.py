@@ -24,7 +24,13 @@ from torch import Tensor, nn
 from cfohlr.config import Config
 from cfohlr.experimental import task_decoder
 from cfohlr.models.belief_embedding import BeliefEmbedding
-from cfohlr.models.decoder import MLP, MixturePrior, TransitionDecoder, build_reward_decoder
+from cfohlr.models.decoder import (
+    MLP,
+    MixturePrior,
+    TransitionDecoder,
+    build_dispersion,
+    build_reward_decoder,
+)
 from cfohlr.models.experts import InstructionGate, SkillExperts, mixture_of_experts
 from cfohlr.models.hyper_policy import HyperHead
 from cfohlr.models.normalization import RunningMeanStd
@@ -34,7 +40,8 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 # Parts that belong to the VAE (trained by the VAE objective only, cfohlr.algo.vae_update);
 # everything else is trained by PPO.
-_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder", "task_decoder")
+_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder", "task_decoder",
+              "dispersion")
 _POLICY_PARTS = ("experts", "gate", "hypernet", "policy_mlp", "critic", "log_std",
                  "belief_embed")
 
@@ -66,11 +73,16 @@ class Agent(nn.Module):
         # VAE. Construction order is fixed so that torch.manual_seed fixes every weight.
         self.encoder = TaskEncoder(obs_dim, act_dim, m, n_components)
         self.latent_prior = MixturePrior(n_components, m.latent_dim)
-        self.reward_decoder = build_reward_decoder(m, cfg.vae, obs_dim, act_dim)
+        # sdvt: SDVT's dispersion layer maps z to the GRU's width for the reward decoder.
+        use_dispersion = cfg.variant == "sdvt"
+        self.reward_decoder = build_reward_decoder(
+            m, cfg.vae, obs_dim, act_dim, next_state=cfg.reward_decoder_next_state,
+            latent_in=m.gru_hidden if use_dispersion else None)
         self.state_decoder = (TransitionDecoder(m.latent_dim, obs_dim, act_dim, obs_dim,
                                                 m.decoder_hidden, m.state_embed_dim,
                                                 m.action_embed_dim)
                               if m.decode_state else None)
+        self.dispersion = build_dispersion(m.latent_dim, m.gru_hidden) if use_dispersion else None
 
         # Policy and critic. seen_dim: the width of the belief they read (embedded or raw).
         feat_dim = self.encoder.feat_dim
@@ -114,6 +126,11 @@ class Agent(nn.Module):
     def _features(self, hidden: Tensor) -> Tensor:
         """Belief features (..., F) of GRU states (..., H)."""
         return self.encoder.features(self.encoder.posterior(hidden))
+
+    def reward_latent(self, z: Tensor) -> Tensor:
+        """The reward decoder's latent input for samples z (..., L): z itself, or SDVT's
+        dispersion h_hat(z) (..., gru_hidden) for the sdvt variant."""
+        return z if self.dispersion is None else self.dispersion(z)
 
     @torch.no_grad()
     def update_belief_stats(self, feats: Tensor) -> None:

@@ -174,10 +174,23 @@ class TransitionDecoder(nn.Module):
         return self.rest(torch.relu(pre))
 
 
-def build_reward_decoder(model: ModelConfig, vae: VAEConfig, obs_dim: int, act_dim: int
+def build_reward_decoder(model: ModelConfig, vae: VAEConfig, obs_dim: int, act_dim: int,
+                         next_state: bool | None = None, latent_in: int | None = None
                          ) -> TransitionDecoder:
-    """The reward decoder p(r_{t+1} | ...) a config asks for: reads s_{t+1} when
-    vae.decoder_next_state (VariBAD / SDVT), else (s_t, a_t) only."""
-    return TransitionDecoder(model.latent_dim, obs_dim, act_dim, 1, model.decoder_hidden,
-                             model.state_embed_dim, model.action_embed_dim,
-                             next_state=vae.decoder_next_state)
+    """The reward decoder p(r_{t+1} | ...) a config asks for: reads s_{t+1} when next_state
+    (default vae.decoder_next_state; VariBAD / SDVT), else (s_t, a_t) only. latent_in: the width
+    of its latent input (default latent_dim; the GRU's width behind SDVT's dispersion layer)."""
+    return TransitionDecoder(latent_in or model.latent_dim, obs_dim, act_dim, 1,
+                             model.decoder_hidden, model.state_embed_dim, model.action_embed_dim,
+                             next_state=vae.decoder_next_state if next_state is None else next_state)
+
+
+DISPERSION_HIDDEN: tuple[int, ...] = (256, 256)
+"""SDVT's dispersion layer z -> 256 -> 256 -> h_hat (decoder_mixture_ext.py ext1-ext3)."""
+
+
+def build_dispersion(latent_dim: int, gru_hidden: int) -> MLP:
+    """SDVT's dispersion layer: z (..., L) -> h_hat (..., H), ReLU between its layers. h_hat
+    replaces z as the reward decoder's latent input and is trained towards the encoder's
+    (detached) GRU state, so that decoding from a virtual z lands among real task beliefs."""
+    return MLP(latent_dim, DISPERSION_HIDDEN, gru_hidden, activation="relu")

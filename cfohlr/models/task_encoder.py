@@ -144,16 +144,30 @@ class TaskEncoder(nn.Module):
         return torch.cat([m, logvar, probs], dim=-1)
 
     def sample(self, post: Posterior) -> Tensor:
-        """Reparameterised z ~ q(z | h) (..., L).
+        """Reparameterised z ~ q(z | h) (..., L); `sample_with_y` without its y."""
+        return self.sample_with_y(post)[0]
+
+    def sample_with_y(self, post: Posterior) -> tuple[Tensor, Tensor]:
+        """Reparameterised z ~ q(z | h) (..., L) and the y it was drawn under (..., K).
 
         K > 1: y is drawn with the straight-through Gumbel-softmax (one-hot forward, softmax
         gradient; temperature 1), so the reconstruction also trains q(y | h); then
-        z = mu_y + sigma_y * eps.
+        z = mu_y + sigma_y * eps. K = 1: y is the constant 1.
         """
         eps = torch.randn_like(post.mean[..., 0, :])
         if self.n_components == 1:
-            return post.mean[..., 0, :] + torch.exp(0.5 * post.logvar[..., 0, :]) * eps
-        y = F.gumbel_softmax(post.logits, tau=1.0, hard=True).unsqueeze(-1)   # (..., K, 1)
-        mean = (y * post.mean).sum(-2)
-        std = (y * torch.exp(0.5 * post.logvar)).sum(-2)
+            z = post.mean[..., 0, :] + torch.exp(0.5 * post.logvar[..., 0, :]) * eps
+            return z, torch.ones_like(post.logits)
+        y = F.gumbel_softmax(post.logits, tau=1.0, hard=True)                 # (..., K)
+        return self.sample_at(post, y, eps), y
+
+    @staticmethod
+    def sample_at(post: Posterior, w: Tensor, eps: Tensor) -> Tensor:
+        """z = sum_k w_k mu_k + (sum_k w_k sigma_k) eps: post with mean, logvar (..., K, L), w
+        (..., K) mixture weights (one-hot: exactly component k), eps (..., L) -> (..., L). For a
+        mixed w this interpolates the components' moments linearly (SDVT's virtual latent
+        q(z | h, y = w) is an MLP of [h, w]; docs/method.md)."""
+        w = w.unsqueeze(-1)                                                   # (..., K, 1)
+        mean = (w * post.mean).sum(-2)
+        std = (w * torch.exp(0.5 * post.logvar)).sum(-2)
         return mean + std * eps

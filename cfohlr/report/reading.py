@@ -13,9 +13,11 @@ from cfohlr.experimental import oracle
 from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
 
-# The paper's claimed ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD) as (better, worse) pairs.
+# The paper's claimed ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR above its SDVT and
+# LDM baselines, Tables 1-2) as (better, worse) pairs.
 PAPER_ORDER = (("cfohlr", "no_c2f"), ("cfohlr", "no_hlc"), ("no_c2f", "varibad"),
-               ("no_hlc", "varibad"), ("cfohlr", "varibad"))
+               ("no_hlc", "varibad"), ("cfohlr", "varibad"), ("cfohlr", "sdvt"),
+               ("cfohlr", "ldm"))
 # Meta-World paper (Yu et al.), Table 1: ML10 meta-test success rates.
 ANCHORS_ML10_TEST = (("RL2", 35.8), ("MAML", 31.6), ("PEARL", 13.0))
 
@@ -155,7 +157,7 @@ def _paper_order(r2: dict[str, stats.Interval], split: str) -> list[str]:
     separated = [(a, b) for a, b in agree if _overlap(r2[a], r2[b]) is False]
     listed = "; ".join(f"{a} vs {b}: {pct(r2[a].estimate)}% vs {pct(r2[b].estimate)}%"
                        for a, b in pairs)
-    return [f"The paper's ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD) on {split} "
+    return [f"The paper's ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR > SDVT, LDM) on {split} "
             f"rollout-2 success: {len(agree)} of the {len(pairs)} pairs present have "
             f"their means in the paper's order, {len(separated)} of them with "
             f"non-overlapping 95% intervals ({listed})."]

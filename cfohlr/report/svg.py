@@ -13,8 +13,9 @@ import numpy as np
 from cfohlr.report.formatting import steps_short
 
 VARIANT_COLOURS = {"cfohlr": "#1f77b4", "no_c2f": "#ff7f0e", "no_hlc": "#2ca02c",
-                   "gmvae": "#9467bd", "varibad": "#d62728"}
-EXTRA_COLOURS = ("#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+                   "gmvae": "#9467bd", "varibad": "#d62728", "sdvt": "#8c564b",
+                   "ldm": "#e377c2"}
+EXTRA_COLOURS = ("#7f7f7f", "#bcbd22", "#17becf")
 
 
 def line_colour(variant: str, i: int) -> str:
