@@ -73,7 +73,8 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
     hcr, lcr on the posterior means at the sampled t >= 1 (t = 0 is the same for every task).
     loss = elbo [+ lambda_hcr * hcr + lambda_lcr * lcr if cfg.use_hlc] [+ the experimental task
     decoder's loss] [sdvt: + SDVT_OCCUPANCY_COEF * occupancy_loss(y) + SDVT_DISPERSION_COEF *
-    dispersion_loss(h_hat, h), the reward decoder then reading h_hat = agent.reward_latent(z)]. hcr and lcr are always reported (without gradient when use_hlc is False).
+    dispersion_loss(h_hat, h), the reward decoder then reading h_hat = agent.reward_latent(z)].
+    hcr and lcr are always reported (without gradient when use_hlc is False).
     Metrics also hold reward_mse, the reward error per decoded transition. Returns (loss,
     metrics of floats).
     """
