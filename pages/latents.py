@@ -151,3 +151,19 @@ chart(cached.local_figure(latent, category, method, stride),
 with st.expander("Separation by instance, per category"):
     table({c: cached.fmt_score(v) for c, v in scores["instance"].items()},
           stem(folder, "latents", "silhouette", "instance"), key="latents-scores")
+
+GAUSSIAN = ("varibad", "ldm")  # a single-Gaussian latent: no q(y | h) to show
+if latent.probs is not None:
+    with st.expander("Mixture components q(y | h)"):
+        st.caption("The mean mixture weights of each class's meta-episodes at the end of a "
+                   "rollout: which components the belief uses for which classes (SDVT's "
+                   "occupancy loss makes the high-index ones fall out of use).")
+        rollouts = list(range(1, latent.n_roll + 1))
+        st.session_state.setdefault("latents-mixture-rollout", 1)
+        rollout = st.segmented_control("At the end of rollout", rollouts,
+                                       key="latents-mixture-rollout") or 1
+        chart(cached.mixture_figure(latent, rollout),
+              stem(folder, "latents", "mixture", f"r{rollout}"), key="latents-mixture")
+elif session.card(folder).variant not in GAUSSIAN:
+    st.caption("Mixture weights q(y | h): not in this view (collected before they were kept); "
+               "delete the checkpoint's cache/latents-*.npz to collect them again.")

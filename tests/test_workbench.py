@@ -35,22 +35,29 @@ MINILM_DIM = 384  # the packaged all-MiniLM-L6-v2
 pytestmark = pytest.mark.filterwarnings("ignore")
 
 
-def make_checkpoint(path: Path, variant: str = "cfohlr", seed: int = 0) -> Path:
-    """Random weights on the smoke benchmark (H=40 reach-v3), with a short progress.csv."""
+def make_checkpoint(path: Path, variant: str = "cfohlr", seed: int = 0,
+                    n_components: int = 1) -> Path:
+    """Random weights on the smoke benchmark (H=40 reach-v3), with a short progress.csv (with
+    the virtual-reward columns for sdvt / ldm, the second iteration all virtual)."""
     cfg = dataclasses.replace(preset("smoke"), variant=variant, seed=seed)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_components=n_components))
     torch.manual_seed(seed)
     instr_dim = MINILM_DIM if cfg.use_language else 0
-    sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": instr_dim, "n_components": 1}
+    sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": instr_dim, "n_components": n_components}
     agent, obs_rms, scaler = build_modules(cfg, **sizes)
     meta = {**sizes, "variant": variant, "benchmark": "smoke", "seed": seed, "iteration": 2,
             "env_steps": 640, "wall_time_s": 3.0}
     out = ckpt_io.save(path, cfg, meta, agent, obs_rms, scaler)
+    virtual = cfg.virtual_kind is not None
     with open(out / "progress.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["iteration", "env_steps", "success_r1", "success_r2", "success_max",
-                    "return_r1", "return_r2"])
-        w.writerow([1, 320, 0.0, 0.25, 0.25, 60.0, 65.0])
-        w.writerow([2, 640, 0.25, 0.5, 0.5, 70.0, 75.0])
+                    "return_r1", "return_r2"]
+                   + (["virtual/frac", "virtual/p", "virtual/reward_mean",
+                       "virtual/env_reward_mean"] if virtual else []))
+        w.writerow([1, 320, 0.0, 0.25, 0.25, 60.0, 65.0] + ([0.0, 0.5, "nan", "nan"] if virtual else []))
+        w.writerow([2, 640, 0.25, 0.5, 0.5, 70.0, 75.0] if not virtual
+                   else [2, 640, "nan", "nan", "nan", "nan", "nan", 1.0, 0.5, 0.4, 0.2])
     return out
 
 
@@ -272,6 +279,31 @@ def test_variants_without_a_gate_say_so(roots: dict[str, Path], monkeypatch: pyt
 
 
 # ------------------------------------------------------------------------------ latents, replay
+
+
+def test_an_sdvt_checkpoint_shows_its_virtual_rewards_and_mixture_weights(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 34: the Overview draws the virtual-reward columns (success curves skip the all-
+    virtual iteration's NaN), and the latent page shows q(y | h) per class for a mixture."""
+    root = tmp_path / "checkpoints"
+    make_checkpoint(root / "smoke-sdvt-s0", variant="sdvt", n_components=3)
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(root))
+    monkeypatch.setenv(checkpoints.RUNS_ENV, str(tmp_path / "runs"))
+    monkeypatch.setenv("CFOHLR_VISER_PORT", "0")
+    at = app("overview")
+    no_exception(at)
+    assert any(e.label == "Virtual rewards during training" for e in at.expander)
+    titles = [c["layout"]["title"]["text"] for c in charts(at)]
+    assert any("Virtual rewards" in t for t in titles)
+    curves = next(c for c in charts(at) if c["layout"]["title"]["text"] == "Learning curves")
+    success = next(t for t in curves["data"] if t["name"].endswith("success_r1"))
+    assert len(values(success["x"])) == 1  # the virtual iteration has no real success
+    at = app("latents")
+    at.number_input[0].set_value(1)
+    button(at, "Collect and show").click().run()
+    no_exception(at)
+    mixture = [c for c in charts(at) if "Mixture weights" in c["layout"]["title"]["text"]]
+    assert mixture and mixture[0]["data"][0]["x"] == ["y = 0", "y = 1", "y = 2"]  # K components
 
 
 def test_latent_page_collects_views_and_scores(with_checkpoint: Path) -> None:

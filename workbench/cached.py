@@ -107,6 +107,12 @@ def holistic_figure(latent: latents.LatentSet, method: str, stride: int) -> go.F
                           latent.horizon)
 
 
+@st.cache_data(max_entries=16, show_spinner=False)
+def mixture_figure(latent: latents.LatentSet, rollout: int) -> go.Figure:
+    """Mean q(y | h) per class at the end of a rollout (figures.mixture_figure)."""
+    return figures.mixture_figure(latent, rollout)
+
+
 @st.cache_data(max_entries=32, show_spinner="Embedding the latents ...")
 def local_figure(latent: latents.LatentSet, category: str, method: str, stride: int
                  ) -> go.Figure:

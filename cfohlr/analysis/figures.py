@@ -241,6 +241,27 @@ def gate_heatmap_figure(table: GateTable, held_out: Collection[str] = ()) -> go.
                    height=max(300, 60 + 26 * len(rows)))
 
 
+def mixture_figure(latents: LatentSet, rollout: int = 1) -> go.Figure:
+    """Heatmap of the mean mixture weights q(y = k | h) per task class at the end of rollout
+    `rollout` (1-based), from a LatentSet with probs: which of the K components each class's
+    belief puts its mass on (SDVT's occupancy loss makes the high-index ones fall out of use).
+    Raises ValueError without probs."""
+    if latents.probs is None:
+        raise ValueError("this latent set has no mixture weights (a Gaussian latent, or a view "
+                         "collected before they were kept)")
+    classes = list(dict.fromkeys(latents.categories))
+    cats = np.array(latents.categories)
+    p = latents.probs[:, rollout - 1]
+    mean = np.stack([p[cats == c].mean(0) for c in classes])
+    K = mean.shape[1]
+    fig = go.Figure(go.Heatmap(
+        z=mean, x=[f"y = {k}" for k in range(K)], y=classes, zmin=0.0, zmax=1.0,
+        colorscale="Viridis", colorbar={"title": "q(y | h)"}, texttemplate="%{z:.2f}",
+        hovertemplate="%{y}<br>%{x}: %{z:.3f}<extra></extra>"))
+    return _layout(fig, f"Mixture weights q(y | h) at the end of rollout {rollout} (mean per class)",
+                   yaxis={"autorange": "reversed"}, height=max(300, 60 + 26 * len(classes)))
+
+
 def gate_difference_figure(diff: GateDiff) -> go.Figure:
     """Gate weights of two texts side by side, and their difference."""
     K = len(diff.alpha_a)

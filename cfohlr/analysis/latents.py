@@ -53,6 +53,10 @@ class LatentSet:
     n_roll: int
     split: str
     deterministic: bool
+    probs: np.ndarray | None = None
+    """(N, n_roll, K) float32 mixture weights q(y | h) at the end of each rollout, for
+    checkpoints with a mixture latent (K > 1); None otherwise, and in views collected before
+    they were kept."""
 
     @property
     def n_steps(self) -> int:
@@ -89,8 +93,9 @@ class LatentSet:
                   "categories": self.categories, "horizon": self.horizon, "n_roll": self.n_roll,
                   "split": self.split, "deterministic": self.deterministic}
         tmp = path.with_name(f".{path.stem}.tmp.npz")
+        extra = {} if self.probs is None else {"probs": self.probs}
         np.savez_compressed(tmp, z=self.z, instances=self.instances, success=self.success,
-                            header=np.array(json.dumps(header)))
+                            header=np.array(json.dumps(header)), **extra)
         tmp.replace(path)
         return path
 
@@ -104,7 +109,7 @@ class LatentSet:
                                  f"expected {CACHE_VERSION}")
             return cls(f["z"], header["task_ids"], header["categories"], f["instances"],
                        f["success"], header["horizon"], header["n_roll"], header["split"],
-                       header["deterministic"])
+                       header["deterministic"], f["probs"] if "probs" in f.files else None)
 
 
 def request_key(ck: ckpt_io.Checkpoint, request: dict[str, Any]) -> str:
@@ -222,11 +227,16 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     finally:
         if bar is not None:
             bar.close()
+    probs = None
+    if ck.agent.n_components > 1 and res.feats is not None:
+        # The feature layout [mean (L), logvar (L), q(y | h) (K)] (task_encoder.py).
+        ends = np.arange(1, ck.cfg.env.n_roll + 1) * H
+        probs = np.ascontiguousarray(res.feats[:, ends, 2 * res.latent_dim:], dtype=np.float32)
     out = LatentSet(np.ascontiguousarray(res.latents, dtype=np.float32),
                     [t.task_id for t in specs], [t.category for t in specs],
                     np.array([t.instance for t in specs]), res.success, H, ck.cfg.env.n_roll,
                     specs[0].split if len({t.split for t in specs}) == 1 else "mixed",
-                    deterministic)
+                    deterministic, probs)
     if cache:
         file.parent.mkdir(exist_ok=True)
         out.save(file)
