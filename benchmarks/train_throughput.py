@@ -3,6 +3,11 @@ in one run, with the CPU time each part takes (what bounds the rest on a small m
 
     .venv/bin/python benchmarks/train_throughput.py [--iterations 3] [--variants cfohlr varibad]
         [--meta-episodes 5] [--peer-iterations 2] [--double-buffer] [--overlap-vae] [--device cuda]
+        [--sdvt-ratio 1.0] [--no-peer]
+
+sdvt and ldm (issue 34) go in --variants like the others: sdvt with every timed iteration virtual
+(--sdvt-ratio 1: the cost of SDVT's virtual iterations; its own schedule makes almost none
+virtual at these budgets), ldm with its default one mixture env of ten.
 
 Rows, all on the ML10 train mix (one task of each of the 10 classes, goal hidden):
 - the sampler with random actions (10 envs, the config's workers), over --meta-episodes;
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import resource
 import statistics
@@ -31,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfohlr.config import preset
+from cfohlr.config import VirtualConfig, preset
 from cfohlr.tasks import Sampler, load_benchmark
 from cfohlr.train import Trainer
 
@@ -157,24 +163,33 @@ def main() -> None:
                         help="also time the trainer with env.double_buffer")
     parser.add_argument("--overlap-vae", action="store_true",
                         help="also time the trainer with train.overlap_vae")
+    parser.add_argument("--sdvt-ratio", type=float, default=1.0,
+                        help="sdvt's probability that a timed iteration is virtual (virtual.ratio)")
+    parser.add_argument("--no-peer", action="store_true",
+                        help="skip the random-action and CleanRL-style rows (ratios to them blank)")
     parser.add_argument("--device", default="cpu",
                         help="the trainer's device (cuda: acting and updates on the GPU)")
     args = parser.parse_args()
     cfg = dataclasses.replace(preset("ml10"), device=args.device)
     print(f"load average at start: {os.getloadavg()[0]:.1f}; {os.cpu_count()} CPUs; device {args.device}")
-    random_rate, random_cpu = random_action_rate(cfg, args.meta_episodes)
-    peer = peer_rate(cfg, args.peer_iterations)
     print(f"{'what':<38} {'steps/s':>8} {'/peer':>6} {'/random':>8}  CPU-s per 10k steps")
-    print(f"{'sampler, random actions':<38} {random_rate:>8,.0f} {random_rate / peer['steps_per_s']:>6.2f} "
-          f"{1:>8.2f}  workers {random_cpu:.1f}")
-    print(f"{'CleanRL-style PPO (one process)':<38} {peer['steps_per_s']:>8,.0f} {1:>6.2f} "
-          f"{peer['steps_per_s'] / random_rate:>8.2f}  main {peer['main_cpu']:.1f}")
+    if args.no_peer:
+        random_rate, peer = math.nan, {"steps_per_s": math.nan}
+    else:
+        random_rate, random_cpu = random_action_rate(cfg, args.meta_episodes)
+        peer = peer_rate(cfg, args.peer_iterations)
+        print(f"{'sampler, random actions':<38} {random_rate:>8,.0f} "
+              f"{random_rate / peer['steps_per_s']:>6.2f} {1:>8.2f}  workers {random_cpu:.1f}")
+        print(f"{'CleanRL-style PPO (one process)':<38} {peer['steps_per_s']:>8,.0f} {1:>6.2f} "
+              f"{peer['steps_per_s'] / random_rate:>8.2f}  main {peer['main_cpu']:.1f}")
     modes = [("", False, False)]
     modes += [(" double-buffered", True, False)] if args.double_buffer else []
     modes += [(" VAE overlapped", False, True)] if args.overlap_vae else []
     for variant in args.variants:
         for label, db, overlap in modes:
-            vcfg = dataclasses.replace(cfg, variant=variant,
+            virtual = (VirtualConfig(ratio=args.sdvt_ratio, ratio_per_1e8=0.0)
+                       if variant == "sdvt" else VirtualConfig())
+            vcfg = dataclasses.replace(cfg, variant=variant, virtual=virtual,
                                        env=dataclasses.replace(cfg.env, double_buffer=db),
                                        train=dataclasses.replace(cfg.train, overlap_vae=overlap))
             r = trainer_rate(vcfg, max(1, args.iterations))
