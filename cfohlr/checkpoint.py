@@ -14,15 +14,14 @@ its two renames. meta.json, written last, holds the sha256 of each tensor file, 
 checks, and `load` refuses tensors that are not finite. A trainer holds `RunLock` on the
 checkpoint for the whole run (a `.NAME.lock` file beside it), so two never write one folder.
 
-Importing this module costs no torch: the JSON side (resolve, read_meta, upgrade_config, the
-lock) serves readers that never build an agent, such as the workbench's first page; torch,
-safetensors and the models are imported by the functions that move tensors.
+Importing this module costs no torch: the JSON side (resolve, read_meta; the config's migration
+in cfohlr.config_migration, the lock in cfohlr.run_lock) serves readers that never build an
+agent, such as the workbench's first page; torch, safetensors and the models are imported by
+the functions that move tensors.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import fcntl
 import hashlib
 import json
 import os
@@ -33,8 +32,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cfohlr.config import Config, from_dict, to_dict
+from cfohlr.config import Config, to_dict
+from cfohlr.config_migration import ConfigFileError, read_config
 from cfohlr.experimental import LEVERS
+from cfohlr.run_lock import lock_holder
 
 if TYPE_CHECKING:
     import torch
@@ -51,10 +52,6 @@ TENSOR_FILES = ("model.safetensors", "optim.pt", "vae_buffer.safetensors")
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be loaded; the message is one line saying what and how to fix."""
-
-
-class RunLockedError(CheckpointError):
-    """Another live process holds the lock of a checkpoint (a trainer writing it)."""
 
 
 @dataclass
@@ -211,100 +208,6 @@ def resolve(path: str | Path) -> Path:
     return recover(path)
 
 
-def lock_file(path: str | Path) -> Path:
-    """The lock file of checkpoint folder `path`: `.NAME.lock` beside it (in the run folder)."""
-    path = Path(path)
-    return path.parent / f".{path.name}.lock"
-
-
-def _holder_pid(fd: int) -> int | None:
-    try:
-        return int(json.loads(os.pread(fd, 4096, 0).decode())["pid"])
-    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
-        return None
-
-
-def lock_holder(path: str | Path) -> int | None:
-    """The PID of the live process holding checkpoint `path`'s RunLock (-1 if it is held but the
-    PID unreadable), or None when nobody holds it. A lock whose holder died is free: the kernel
-    drops an flock with its process."""
-    try:
-        fd = os.open(lock_file(path), os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        pid = _holder_pid(fd)
-        return -1 if pid is None else pid
-    finally:
-        os.close(fd)  # also drops the shared lock taken to probe
-    return None
-
-
-def in_use_message(folder: str | Path, pid: int | None) -> str:
-    """The one line that refuses a run folder another trainer (PID pid, if known) holds."""
-    if pid is None or pid < 0:
-        return (f"{folder} is in use by another trainer; wait for it to finish, or choose another "
-                "--out")
-    return (f"{folder} is in use by another trainer (PID {pid}); wait for it to finish, stop it "
-            f"(kill {pid}), or choose another --out")
-
-
-class RunLock:
-    """The exclusive lock a trainer holds on its checkpoint folder for the whole run (flock on
-    `.NAME.lock`, which records the holder's PID). The kernel releases it when the holder dies,
-    so a stale lock is simply taken over."""
-
-    def __init__(self, path: str | Path):
-        self.file = lock_file(path)
-        self._fd: int | None = None
-
-    def acquire(self, wait_s: float = 1.0) -> int | None:
-        """Take the lock, retrying for wait_s (a reader may probe it for a moment); raises
-        RunLockedError naming the holder's PID. Returns the PID of a previous holder that died
-        without releasing it (a taken-over stale lock), else None."""
-        fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
-        deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() < deadline:
-                    time.sleep(0.05)
-                    continue
-                pid = _holder_pid(fd)
-                os.close(fd)
-                raise RunLockedError(in_use_message(self.file.parent, pid)) from None
-        stale = _holder_pid(fd)  # release() empties the file: a PID left means its holder died
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps({"pid": os.getpid(), "since": time.time()}).encode(), 0)
-        self._fd = fd
-        return stale if stale != os.getpid() else None
-
-    def release(self) -> None:
-        """Drop the lock (idempotent)."""
-        if self._fd is None:
-            return
-        try:
-            os.ftruncate(self._fd, 0)
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-        finally:
-            os.close(self._fd)
-            self._fd = None
-
-    @property
-    def held(self) -> bool:
-        return self._fd is not None
-
-    def __del__(self) -> None:  # a trainer dropped without run() must not keep its folder locked
-        try:
-            self.release()
-        except OSError:
-            pass
-
-
 def read_meta(path: str | Path) -> dict[str, Any]:
     """meta.json of a checkpoint (or run) folder, checked for format; raises CheckpointError."""
     path = resolve(path)
@@ -358,99 +261,6 @@ def _read_json(file: Path) -> dict[str, Any]:
     return data
 
 
-# Options added after checkpoints were shipped, with the value that reproduces those checkpoints
-# (the dataclass default is what new runs get). The experimental levers declare their own
-# (cfohlr.experimental: LEGACY, and defaults that are off).
-_ADDED_OPTIONS: dict[tuple[str, str], Any] = {
-    ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
-    ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
-    # Before the ELBO took VariBAD's convention and the contrastive means their printed form:
-    ("vae", "reconstruction"): "mean",
-    ("vae", "kl_to"): "prior",
-    ("vae", "contrastive_mean"): "pooled",
-    ("vae", "similarity"): "cosine",
-    # Before the ray backend and the two overlap options, every run stepped locally in lock-step:
-    ("env", "backend"): "local",
-    ("env", "ray_actors"): 0,
-    ("env", "double_buffer"): False,
-    ("train", "overlap_vae"): False,
-    ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
-    # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
-    ("vae", "reduction"): "ours",
-    ("vae", "grad_clip"): 0.0,
-    ("vae", "tbptt"): 0,
-    ("vae", "decoder_next_state"): False,
-    ("vae", "decoder_dropout"): 0.0,
-    # Before SDVT's policy conditioning became options (issue 32 item 3): raw belief, free std.
-    ("model", "action_std_min"): 0.0,
-    ("model", "action_std_max"): 0.0,
-    ("model", "belief_embed_dim"): 0,
-}
-
-# Levers that became core options: (lever, field) -> (section, name). A config.json written while
-# the option was a lever keeps its value.
-_GRADUATED: dict[tuple[str, str], tuple[str, str]] = {
-    ("gate_scale", "logit_scale"): ("model", "gate_logit_scale"),
-}
-
-# Research levers deleted in the redesign or after it (docs/notebook/README.md says what each
-# did), with the value that meant "off": a checkpoint that used one cannot be rebuilt by this
-# version.
-_REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
-    ("env", "hide_objects"): False,
-    ("model", "reward_decoder_input"): "transition",
-    ("model", "policy_belief"): "posterior",
-    ("ppo", "info_gain_coef"): 0.0,
-    ("ppo", "success_bonus"): 0.0,
-    ("ppo", "target_distance_coef"): 0.0,
-    ("vae", "norm_obs"): False,
-    ("train", "anneal_action_std_from"): None,
-    ("train", "final_action_std"): ...,  # any value: it was read only with the line above
-    # Deleted after the redesign, once measured (a lever of cfohlr/experimental/: its settings).
-    ("experimental", "vae_input_norm"): {"enabled": False},
-}
-
-
-def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
-    """A config.json of an older checkpoint in today's layout: the options it predates set to
-    what it used, experimental options moved under "experimental". Raises CheckpointError for a
-    checkpoint trained with a lever that was deleted."""
-    experimental = data.get("experimental")
-    for (lever_name, option), (section, name) in _GRADUATED.items():
-        settings = experimental.get(lever_name) if isinstance(experimental, dict) else None
-        part = data.get(section)
-        if isinstance(settings, dict) and isinstance(part, dict) and option in settings:
-            part.setdefault(name, settings[option])
-        if isinstance(experimental, dict) and isinstance(settings, dict):
-            settings.pop(option, None)
-            if not settings:
-                experimental.pop(lever_name)
-    for (section, name), value in _ADDED_OPTIONS.items():
-        part = data.get(section)
-        if isinstance(part, dict) and name not in part:
-            part[name] = value
-    experimental = data.setdefault("experimental", {})
-    for lever in LEVERS:
-        for old, new in lever.LEGACY.items():
-            section, name = old.split(".")
-            part = data.get(section)
-            if isinstance(part, dict) and name in part:
-                experimental.setdefault(lever.NAME, {})[new] = part.pop(name)
-        if isinstance(experimental, dict):  # every lever spelled out, off unless set
-            experimental[lever.NAME] = {**dataclasses.asdict(lever.Settings()),
-                                        **experimental.get(lever.NAME, {})}
-    for (section, name), off in _REMOVED_OPTIONS.items():
-        part = data.get(section)
-        if not isinstance(part, dict) or name not in part:
-            continue
-        value = part.pop(name)
-        if off is not ... and value != off:
-            raise CheckpointError(f"this checkpoint was trained with {section}.{name} = {value!r}, a "
-                                  "research option since removed (docs/notebook/README.md); load it"
-                                  " with cfohlr before that change (git log)")
-    return data
-
-
 def _upgrade_tensor_names(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Tensor names of older checkpoints in today's layout (the levers' LEGACY_TENSORS: exact
     names, or prefixes ending in '.')."""
@@ -481,12 +291,9 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     path = resolve(path)
     meta = read_meta(path)
     try:
-        cfg = from_dict(upgrade_config(_read_json(path / "config.json")))
-    except CheckpointError as e:
-        raise CheckpointError(f"{path}: {e}") from None
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}/config.json does not match this cfohlr's Config ({e}); "
-                              "it was written by another version") from None
+        cfg = read_config(path)
+    except ConfigFileError as e:
+        raise CheckpointError(str(e)) from None
     from cfohlr.config import config_problems
     from cfohlr.tasks.instructions import ALL_CLASSES
 

@@ -30,6 +30,7 @@ from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import experimental
+from cfohlr.config_migration import upgrade_config
 from cfohlr.evaluate import EVAL_FILE, episode_count, evaluate_checkpoint, read_eval, write_eval
 
 CARD_FILE = "card.md"
@@ -155,7 +156,7 @@ def benchmark_label(config: dict[str, Any], meta: dict[str, Any]) -> str:
     """"ml10", "ml1 (reach-v3)", plus the label of every experimental lever that is on, from a
     checkpoint's config.json (any version) and meta.json: what card and report group by, so that
     runs of different settings are never pooled."""
-    config = ckpt_io.upgrade_config(copy.deepcopy(config))
+    config = upgrade_config(copy.deepcopy(config))
     env = config.get("env", {})
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):

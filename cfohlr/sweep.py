@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import run_lock
 from cfohlr.config import PRESETS, VARIANTS, preset
 from cfohlr.distributed import import_ray, init_ray
 from cfohlr.train import CHECKPOINT_DIR, RunFolderError, check_run_folder
@@ -93,9 +94,9 @@ def trial_env_steps(trial: Trial) -> int | None:
 def trial_state(trial: Trial, budget: int) -> str:
     """'done' (its checkpoint reached the budget), 'resume' (an earlier checkpoint) or 'new'.
     Raises SweepError when the folder cannot hold the run or a live trainer holds it."""
-    pid = ckpt_io.lock_holder(trial.out / CHECKPOINT_DIR)
+    pid = run_lock.lock_holder(trial.out / CHECKPOINT_DIR)
     if pid is not None:
-        raise SweepError(ckpt_io.in_use_message(trial.out, pid))
+        raise SweepError(run_lock.in_use_message(trial.out, pid))
     try:
         check_run_folder(trial.out, resume=False)  # a run folder holds only run files, resumed or not
     except RunFolderError as e:

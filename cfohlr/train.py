@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import run_lock
 from cfohlr.algo import virtual
 from cfohlr.algo.belief_diagnostics import GoalReadout, belief_metrics, gate_metrics
 from cfohlr.algo.gae import compute_gae
@@ -171,7 +172,7 @@ class Trainer:
         """benchmark and sampler default to the ones cfg.env describes; tests pass small fakes.
 
         Raises ConfigError (a bad value), RunFolderError (an `out` this run cannot use) or
-        ckpt_io.RunLockedError (another trainer holds `out`) before it builds anything."""
+        run_lock.RunLockedError (another trainer holds `out`) before it builds anything."""
         self.cfg = cfg = validate(cfg, None if benchmark is not None else ALL_CLASSES)
         self.out = Path(out)
         self.quiet = quiet
@@ -181,7 +182,7 @@ class Trainer:
                               "(--device cpu)")
         check_run_folder(self.out, resume)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.lock = ckpt_io.RunLock(self.out / CHECKPOINT_DIR)
+        self.lock = run_lock.RunLock(self.out / CHECKPOINT_DIR)
         stale = self.lock.acquire()
         try:
             self._start(resume, benchmark, sampler)

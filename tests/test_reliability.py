@@ -22,6 +22,7 @@ import torch
 from safetensors.torch import load_file
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import run_lock
 from cfohlr.cli import main as cli_main
 from cfohlr.config import ConfigError, TrainConfig, config_problems, preset, validate
 from cfohlr.models.factory import build_modules
@@ -117,7 +118,7 @@ def test_a_non_finite_weight_stops_the_run_and_leaves_the_checkpoint_untouched(t
     assert "\n" not in msg
     assert {f.name: f.read_bytes() for f in (out / "checkpoint").iterdir()} == before
     assert len(rows(out / "progress.csv")) == 1  # the diverged iteration was not logged
-    assert ckpt_io.lock_holder(out / "checkpoint") is None  # and the lock was released
+    assert run_lock.lock_holder(out / "checkpoint") is None  # and the lock was released
 
 
 def test_checkpoints_with_non_finite_tensors_are_refused_in_one_line(tmp_path):
@@ -145,7 +146,7 @@ def test_two_trainers_on_one_folder_the_second_is_refused_with_the_holders_pid(t
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         end = time.time() + 180
-        while ckpt_io.lock_holder(out / "checkpoint") != first.pid:
+        while run_lock.lock_holder(out / "checkpoint") != first.pid:
             assert first.poll() is None and time.time() < end, first.stderr and first.stderr.read()
             time.sleep(0.1)
         for extra in ([], ["--resume"], ["--seed", "1"]):
@@ -154,7 +155,7 @@ def test_two_trainers_on_one_folder_the_second_is_refused_with_the_holders_pid(t
             line = one_line(second.stderr)
             assert f"PID {first.pid}" in line and "in use" in line, line
         # Refused by the Trainer itself too (the CLI's early check aside).
-        with pytest.raises(ckpt_io.RunLockedError, match=f"PID {first.pid}"):
+        with pytest.raises(run_lock.RunLockedError, match=f"PID {first.pid}"):
             Trainer(smoke(1), out, resume=True, quiet=True)
         while not (out / "checkpoint" / "meta.json").exists():
             assert first.poll() is None and time.time() < end
@@ -172,8 +173,8 @@ def test_two_trainers_on_one_folder_the_second_is_refused_with_the_holders_pid(t
 
 LOCK_AND_DIE = r"""
 import os, sys
-from cfohlr import checkpoint as ckpt_io
-lock = ckpt_io.RunLock(sys.argv[1])
+from cfohlr import run_lock
+lock = run_lock.RunLock(sys.argv[1])
 lock.acquire()
 print("locked", flush=True)
 os.kill(os.getpid(), 9)
@@ -186,16 +187,16 @@ def test_a_lock_whose_holder_died_is_taken_over(tmp_path):
     proc = subprocess.run([sys.executable, "-c", LOCK_AND_DIE, str(path)], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert proc.stdout.strip() == "locked" and proc.returncode == -9
-    assert ckpt_io.lock_holder(path) is None  # the kernel dropped the dead holder's lock
-    lock = ckpt_io.RunLock(path)
+    assert run_lock.lock_holder(path) is None  # the kernel dropped the dead holder's lock
+    lock = run_lock.RunLock(path)
     stale = lock.acquire()
     assert isinstance(stale, int) and stale != os.getpid()  # the dead holder, named
-    with pytest.raises(ckpt_io.RunLockedError, match=f"PID {os.getpid()}"):
-        ckpt_io.RunLock(path).acquire(wait_s=0.1)
-    assert ckpt_io.lock_holder(path) == os.getpid()
+    with pytest.raises(run_lock.RunLockedError, match=f"PID {os.getpid()}"):
+        run_lock.RunLock(path).acquire(wait_s=0.1)
+    assert run_lock.lock_holder(path) == os.getpid()
     lock.release()
-    assert ckpt_io.lock_holder(path) is None
-    assert ckpt_io.RunLock(path).acquire() is None  # released cleanly: nothing stale
+    assert run_lock.lock_holder(path) is None
+    assert run_lock.RunLock(path).acquire() is None  # released cleanly: nothing stale
 
 
 # ---------------------------------------------------------------- determinism

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr import cli
+from cfohlr import cli, run_lock
 from cfohlr.config import TrainConfig, preset
 from cfohlr.distributed.collector import INSTALL_HINT
 from cfohlr.sweep import (
@@ -71,7 +71,7 @@ def test_trial_state_reads_the_run_folder(one_iteration: Trial, tmp_path: Path) 
     (fresh.out / "notes.txt").write_text("mine")
     with pytest.raises(SweepError, match="not a cfohlr run folder"):
         trial_state(fresh, 1)
-    lock = ckpt_io.RunLock(one_iteration.out / CHECKPOINT_DIR)
+    lock = run_lock.RunLock(one_iteration.out / CHECKPOINT_DIR)
     lock.acquire()
     try:
         with pytest.raises(SweepError, match="in use by another trainer"):

@@ -8,7 +8,6 @@ import dataclasses
 import pytest
 import torch
 
-from cfohlr import checkpoint as ckpt_io
 from cfohlr.algo.vae_update import (
     VAE_CLIP_PARTS,
     VAEBatch,
@@ -28,6 +27,7 @@ from cfohlr.config import (
     validate,
     with_fields,
 )
+from cfohlr.config_migration import upgrade_config
 from cfohlr.models import Agent
 from cfohlr.models.decoder import TransitionDecoder, build_reward_decoder
 from cfohlr.models.task_encoder import TaskEncoder
@@ -107,7 +107,7 @@ def test_a_config_json_without_the_new_fields_loads_with_todays_behaviour() -> N
     data = to_dict(preset("ml1"))
     for k in NEW_FIELDS:
         del data["vae"][k]
-    cfg = from_dict(ckpt_io.upgrade_config(data))
+    cfg = from_dict(upgrade_config(data))
     assert {k: getattr(cfg.vae, k) for k in NEW_FIELDS} == NEW_FIELDS
 
 

@@ -105,15 +105,12 @@ def r2_test_success(path: Path) -> float | None:
 
 def is_oracle(path: Path) -> bool:
     """True when the checkpoint's config.json shows the goal in the observation."""
-    import json
-
-    from cfohlr import experimental
+    from cfohlr.config_migration import ConfigFileError, read_config
     from cfohlr.experimental import oracle
 
     try:
-        config = ckpt_io.upgrade_config(json.loads((ckpt_io.resolve(path) / "config.json").read_text()))
-        settings = experimental.settings_of(config.get("experimental"), oracle)
-    except (OSError, ValueError, AttributeError, TypeError, ckpt_io.CheckpointError):
+        settings = read_config(ckpt_io.resolve(path)).experimental.oracle
+    except (OSError, ConfigFileError):
         return False
     return oracle.goal_observable(settings)
 

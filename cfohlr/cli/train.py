@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ def main(argv: list[str]) -> int:
     """Train a preset (any Config field overridable, tyro syntax); 0 done, 1 failed, 2 bad usage,
     128 + N stopped by signal N after saving (130 SIGINT, 143 SIGTERM)."""
     from cfohlr import checkpoint as ckpt_io
+    from cfohlr import run_lock
     from cfohlr.config import PRESETS
 
     def fail(message: str, status: int) -> int:
@@ -33,11 +33,12 @@ def main(argv: list[str]) -> int:
     parser.add_argument("-h", "--help", action="store_true")
     known, rest = parser.parse_known_args(argv)
     # A folder another trainer holds is refused first, before the slow imports.
-    if known.out is not None and (pid := ckpt_io.lock_holder(Path(known.out) / "checkpoint")):
-        return fail(ckpt_io.in_use_message(known.out, pid), 1)
+    if known.out is not None and (pid := run_lock.lock_holder(Path(known.out) / "checkpoint")):
+        return fail(run_lock.in_use_message(known.out, pid), 1)
 
     from cfohlr.cli.config_args import ArgumentsError, parse_config
-    from cfohlr.config import ConfigError, config_problems, from_dict, preset
+    from cfohlr.config import ConfigError, config_problems, preset
+    from cfohlr.config_migration import ConfigFileError, read_config
     from cfohlr.distributed import RolloutWorkerError  # a failed rollout actor: one line
     from cfohlr.tasks.instructions import ALL_CLASSES
     from cfohlr.train import CHECKPOINT_DIR, RunFolderError, Trainer, TrainError, check_run_folder
@@ -61,8 +62,8 @@ def main(argv: list[str]) -> int:
             return fail(f"nothing to resume in {known.out} (no {saved}); drop --resume to start a "
                         "new run", 2)
         try:
-            default = from_dict(ckpt_io.upgrade_config(json.loads(saved.read_text())))
-        except (ckpt_io.CheckpointError, TypeError, ValueError) as e:
+            default = read_config(saved.parent)
+        except ConfigFileError as e:
             return fail(f"{saved} is not a readable config ({e}); the checkpoint is corrupt", 1)
     try:
         cfg = parse_config(default, rest, prog="cfohlr train")
@@ -87,7 +88,7 @@ def main(argv: list[str]) -> int:
         path = trainer.run()
     except (ConfigError, RunFolderError) as e:
         return fail(str(e), 2)
-    except (ckpt_io.CheckpointError, TrainError, RolloutWorkerError) as e:
+    except (ckpt_io.CheckpointError, run_lock.RunLockedError, TrainError, RolloutWorkerError) as e:
         return fail(str(e), 1)
     except KeyboardInterrupt:
         if trainer is None:

@@ -4,7 +4,7 @@ Every lever module declares
     NAME       its field under `Config.experimental` and its CLI prefix (--experimental.NAME.*)
     Settings   a frozen dataclass whose defaults switch the lever off
     LEGACY     {"section.field": "settings_field"}: where checkpoints written before the
-               redesign kept its options (cfohlr.checkpoint.upgrade_config moves them here)
+               redesign kept its options (cfohlr.config_migration.upgrade_config moves them here)
     label(s)   what ship's benchmark label appends when the lever is on (None when off); runs
                with different labels are never pooled in a report
     card(s)    the model card's (field, text) row when the lever is on (None when off)

@@ -14,6 +14,7 @@ import numpy as np
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import stats
 from cfohlr.analysis.progress import read_progress
+from cfohlr.config_migration import ConfigFileError, upgrade_config
 from cfohlr.evaluate import EVAL_FILE, EvaluationError, aggregate, is_stale, read_eval
 from cfohlr.ship import CARD_FILE, LATENT_FILE, benchmark_label
 
@@ -132,7 +133,10 @@ def _read_shipped(folder: Path, name: str) -> Shipped | str:
         report = read_eval(folder / EVAL_FILE)
     except EvaluationError as e:
         return str(e).replace(str(folder), name)
-    config = ckpt_io.upgrade_config(_read_json(folder / "config.json"))
+    try:
+        config = upgrade_config(_read_json(folder / "config.json"))
+    except ConfigFileError as e:
+        return str(e).replace(str(folder), name)
     env = config.get("env", {})
     latents = _read_json(folder / LATENT_FILE) if (folder / LATENT_FILE).exists() else None
     try:

@@ -1,0 +1,139 @@
+"""Reading a checkpoint's config.json: the migration of older configs to today's Config, and
+`read_config(folder)`, the one call every reader makes.
+
+A config.json is kept as written; reading it sets the options a checkpoint predates to what it
+used (`_ADDED_OPTIONS`), moves options that were research levers to or from
+cfohlr.experimental, and refuses a checkpoint trained with a lever since deleted. No torch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from cfohlr.config import Config, from_dict
+from cfohlr.experimental import LEVERS
+
+CONFIG_FILE = "config.json"
+
+
+class ConfigFileError(ValueError):
+    """A config.json that cannot give a Config (unreadable, of another version, or trained with a
+    deleted lever); the message is one line saying what and how to fix."""
+
+
+# Options added after checkpoints were shipped, with the value that reproduces those checkpoints
+# (the dataclass default is what new runs get). The experimental levers declare their own
+# (cfohlr.experimental: LEGACY, and defaults that are off).
+_ADDED_OPTIONS: dict[tuple[str, str], Any] = {
+    ("ppo", "norm_belief"): False,  # before it, the policy saw the raw belief
+    ("ppo", "anneal_lr"): False,  # before it, the PPO learning rate was constant
+    # Before the ELBO took VariBAD's convention and the contrastive means their printed form:
+    ("vae", "reconstruction"): "mean",
+    ("vae", "kl_to"): "prior",
+    ("vae", "contrastive_mean"): "pooled",
+    ("vae", "similarity"): "cosine",
+    # Before the ray backend and the two overlap options, every run stepped locally in lock-step:
+    ("env", "backend"): "local",
+    ("env", "ray_actors"): 0,
+    ("env", "double_buffer"): False,
+    ("train", "overlap_vae"): False,
+    ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
+    # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
+    ("vae", "reduction"): "ours",
+    ("vae", "grad_clip"): 0.0,
+    ("vae", "tbptt"): 0,
+    ("vae", "decoder_next_state"): False,
+    ("vae", "decoder_dropout"): 0.0,
+    # Before SDVT's policy conditioning became options (issue 32 item 3): raw belief, free std.
+    ("model", "action_std_min"): 0.0,
+    ("model", "action_std_max"): 0.0,
+    ("model", "belief_embed_dim"): 0,
+}
+
+# Levers that became core options: (lever, field) -> (section, name). A config.json written while
+# the option was a lever keeps its value.
+_GRADUATED: dict[tuple[str, str], tuple[str, str]] = {
+    ("gate_scale", "logit_scale"): ("model", "gate_logit_scale"),
+}
+
+# Research levers deleted in the redesign or after it (docs/notebook/README.md says what each
+# did), with the value that meant "off": a checkpoint that used one cannot be rebuilt by this
+# version.
+_REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
+    ("env", "hide_objects"): False,
+    ("model", "reward_decoder_input"): "transition",
+    ("model", "policy_belief"): "posterior",
+    ("ppo", "info_gain_coef"): 0.0,
+    ("ppo", "success_bonus"): 0.0,
+    ("ppo", "target_distance_coef"): 0.0,
+    ("vae", "norm_obs"): False,
+    ("train", "anneal_action_std_from"): None,
+    ("train", "final_action_std"): ...,  # any value: it was read only with the line above
+    # Deleted after the redesign, once measured (a lever of cfohlr/experimental/: its settings).
+    ("experimental", "vae_input_norm"): {"enabled": False},
+}
+
+
+def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
+    """A config.json of an older checkpoint in today's layout: the options it predates set to
+    what it used, experimental options moved under "experimental". Raises ConfigFileError for a
+    checkpoint trained with a lever that was deleted."""
+    experimental = data.get("experimental")
+    for (lever_name, option), (section, name) in _GRADUATED.items():
+        settings = experimental.get(lever_name) if isinstance(experimental, dict) else None
+        part = data.get(section)
+        if isinstance(settings, dict) and isinstance(part, dict) and option in settings:
+            part.setdefault(name, settings[option])
+        if isinstance(experimental, dict) and isinstance(settings, dict):
+            settings.pop(option, None)
+            if not settings:
+                experimental.pop(lever_name)
+    for (section, name), value in _ADDED_OPTIONS.items():
+        part = data.get(section)
+        if isinstance(part, dict) and name not in part:
+            part[name] = value
+    experimental = data.setdefault("experimental", {})
+    for lever in LEVERS:
+        for old, new in lever.LEGACY.items():
+            section, name = old.split(".")
+            part = data.get(section)
+            if isinstance(part, dict) and name in part:
+                experimental.setdefault(lever.NAME, {})[new] = part.pop(name)
+        if isinstance(experimental, dict):  # every lever spelled out, off unless set
+            experimental[lever.NAME] = {**dataclasses.asdict(lever.Settings()),
+                                        **experimental.get(lever.NAME, {})}
+    for (section, name), off in _REMOVED_OPTIONS.items():
+        part = data.get(section)
+        if not isinstance(part, dict) or name not in part:
+            continue
+        value = part.pop(name)
+        if off is not ... and value != off:
+            raise ConfigFileError(f"this checkpoint was trained with {section}.{name} = {value!r}, a "
+                                  "research option since removed (docs/notebook/README.md); load it"
+                                  " with cfohlr before that change (git log)")
+    return data
+
+
+def read_config(folder: str | Path) -> Config:
+    """The Config of checkpoint folder `folder` (its config.json, upgraded to today's layout).
+    Raises ConfigFileError with one line for a missing, unreadable or foreign file, or one of a
+    checkpoint trained with a deleted lever. The values are not range-checked here
+    (cfohlr.config.config_problems does that)."""
+    file = Path(folder) / CONFIG_FILE
+    try:
+        data = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigFileError(f"{file} is unreadable or not JSON ({type(e).__name__}: {e}); the "
+                              "checkpoint is corrupt, use an earlier one or retrain") from None
+    if not isinstance(data, dict):
+        raise ConfigFileError(f"{file} does not hold a JSON object; the checkpoint is corrupt")
+    try:
+        return from_dict(upgrade_config(data))
+    except ConfigFileError as e:
+        raise ConfigFileError(f"{folder}: {e}") from None
+    except (TypeError, ValueError, AttributeError) as e:
+        raise ConfigFileError(f"{file} does not match this cfohlr's Config ({e}); it was written "
+                              "by another version") from None
