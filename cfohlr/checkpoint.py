@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cfohlr.config import Config, to_dict
-from cfohlr.config_migration import ConfigFileError, read_config
+from cfohlr.config_migration import ConfigFileError, read_config, read_json_object
 from cfohlr.experimental import LEVERS
 from cfohlr.run_lock import lock_holder
 
@@ -252,13 +252,9 @@ _META_FIELDS: dict[str, type | tuple[type, ...]] = {
 
 def _read_json(file: Path) -> dict[str, Any]:
     try:
-        data = json.loads(file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{file} is unreadable or not JSON ({type(e).__name__}: {e}); "
-                              "the checkpoint is corrupt, use an earlier one or retrain") from None
-    if not isinstance(data, dict):
-        raise CheckpointError(f"{file} does not hold a JSON object; the checkpoint is corrupt")
-    return data
+        return read_json_object(file)
+    except ConfigFileError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def _upgrade_tensor_names(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -123,13 +123,7 @@ def read_config(folder: str | Path) -> Config:
     checkpoint trained with a deleted lever. The values are not range-checked here
     (cfohlr.config.config_problems does that)."""
     file = Path(folder) / CONFIG_FILE
-    try:
-        data = json.loads(file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigFileError(f"{file} is unreadable or not JSON ({type(e).__name__}: {e}); the "
-                              "checkpoint is corrupt, use an earlier one or retrain") from None
-    if not isinstance(data, dict):
-        raise ConfigFileError(f"{file} does not hold a JSON object; the checkpoint is corrupt")
+    data = read_json_object(file)
     try:
         return from_dict(upgrade_config(data))
     except ConfigFileError as e:
@@ -137,3 +131,16 @@ def read_config(folder: str | Path) -> Config:
     except (TypeError, ValueError, AttributeError) as e:
         raise ConfigFileError(f"{file} does not match this cfohlr's Config ({e}); it was written "
                               "by another version") from None
+
+
+def read_json_object(file: Path) -> dict[str, Any]:
+    """A checkpoint's JSON file (config.json, meta.json) as a dict; ConfigFileError with one line
+    for a file that is unreadable, not JSON, or not an object."""
+    try:
+        data = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigFileError(f"{file} is unreadable or not JSON ({type(e).__name__}: {e}); the "
+                              "checkpoint is corrupt, use an earlier one or retrain") from None
+    if not isinstance(data, dict):
+        raise ConfigFileError(f"{file} does not hold a JSON object; the checkpoint is corrupt")
+    return data
