@@ -4,13 +4,16 @@
         --every 250000 --until 1500000
 
 Each cell is the mean over the iterations in the window ending at that step count of the training
-batch's success (sampled actions, any step of the rollout): rollout 1 / rollout 2.
+batch's success (sampled actions, any step of the rollout): rollout 1 / rollout 2 (/ max with
+--max), over the real iterations (sdvt's all-virtual ones have no success; "virtual" when a
+window holds only those).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import math
 from pathlib import Path
 
 
@@ -25,6 +28,7 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--every", type=int, default=250_000, help="window width in env steps")
     parser.add_argument("--until", type=int, default=None, help="last env-step count to report")
+    parser.add_argument("--max", action="store_true", help="also the success in either rollout")
     args = parser.parse_args()
     data = {run.name: read(run) for run in args.runs}
     last = args.until or int(max(rows[-1]["env_steps"] for rows in data.values()))
@@ -38,9 +42,17 @@ def main() -> None:
             if not window:
                 cells.append("-")
                 continue
-            r1 = sum(r["success_r1"] for r in window) / len(window)
-            r2 = sum(r["success_r2"] for r in window) / len(window)
-            cells.append(f"{100 * r1:.0f}% / {100 * r2:.0f}%")
+            # Real iterations only: success is NaN where every env was virtual (sdvt).
+            real = [r for r in window if not math.isnan(r["success_r1"])]
+            if not real:
+                cells.append("virtual")
+                continue
+            r1 = sum(r["success_r1"] for r in real) / len(real)
+            r2 = sum(r["success_r2"] for r in real) / len(real)
+            cell = f"{100 * r1:.0f}% / {100 * r2:.0f}%"
+            if args.max:
+                cell += f" / max {100 * sum(r['success_max'] for r in real) / len(real):.0f}%"
+            cells.append(cell)
         print(f"| {mark:,} | " + " | ".join(cells) + " |")
 
 
