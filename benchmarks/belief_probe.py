@@ -61,7 +61,7 @@ def collect(ck: ckpt_io.Checkpoint, split: str, goals: int
             B = sampler.n_envs
             res = run_meta_episodes(ck.agent, tasks, sampler,
                                     instr if ck.cfg.use_language else None,
-                                    ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+                                    ck.policy_obs_rms,
                                     deterministic=True, seed=0, record_latents=True)
     finally:
         ck.agent.encoder_step = step

@@ -45,7 +45,7 @@ def main() -> None:
     instr, _ = embed_instructions(ck.cfg, bench.instructions)
     tasks = select_tasks(bench, "train", [args.task], args.goals)
     own, other = instr[args.task], instr[args.toward]
-    obs_rms = ck.obs_rms if ck.cfg.ppo.norm_obs else None
+    obs_rms = ck.policy_obs_rms
     print(f"{args.checkpoint}: {args.task} ({len(tasks)} goals) with its instruction moved "
           f"towards {args.toward}'s")
     print(f"{'lambda':>6}  {'gate (experts 0..K-1)':<30} {'success r1 %':>12} {'success r2 %':>12} "

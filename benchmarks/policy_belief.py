@@ -47,7 +47,7 @@ def record(ck: ckpt_io.Checkpoint, goals: int) -> tuple[np.ndarray, np.ndarray, 
 
     with open_sampler(ck.cfg, len(tasks)) as sampler:
         res = run_meta_episodes(ck.agent, tasks, sampler, instr if ck.cfg.use_language else None,
-                                ck.obs_rms if ck.cfg.ppo.norm_obs else None, deterministic=True,
+                                ck.policy_obs_rms, deterministic=True,
                                 seed=0, on_step=keep)
     rows = torch.stack([instr[t.category] for t in tasks]) if ck.cfg.use_language else None
     return obs, feat, rows, float(res.success[:, -1].mean())

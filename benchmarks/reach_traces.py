@@ -75,7 +75,7 @@ def main() -> None:
 
     with open_sampler(ck.cfg, len(tasks)) as sampler:
         res = run_meta_episodes(ck.agent, tasks, sampler, instr if ck.cfg.use_language else None,
-                                ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+                                ck.policy_obs_rms,
                                 deterministic=not args.stochastic, seed=0, on_step=hook,
                                 record_latents=True)
     dist = distance_from_reward(reward, goals)

@@ -195,7 +195,7 @@ def collect(source: str, fit_per_goal: int, probe: bool, out: Path, seed: int,
                 agent = ck.agent
                 emb, _ = embed_instructions(cfg, bench.instructions)
                 instr = emb if cfg.use_language else None
-                obs_rms = ck.obs_rms if cfg.ppo.norm_obs else None
+                obs_rms = ck.policy_obs_rms
             rec = _record(agent, tasks, sampler, instr, obs_rms, deterministic, seed + i)
             rec["goals"] = torch.from_numpy(task_goals(tasks))
             rec["instance"] = torch.tensor([t.instance for t in tasks])

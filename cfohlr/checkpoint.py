@@ -67,6 +67,12 @@ class Checkpoint:
     optim_state: dict[str, Any] | None = field(default=None, repr=False)
     resume_tensors: dict[str, torch.Tensor] | None = field(default=None, repr=False)
 
+    @property
+    def policy_obs_rms(self) -> RunningMeanStd | None:
+        """The observation normaliser the policy acts with: obs_rms when the config normalises
+        the policy's observations (ppo.norm_obs), else None (it acts on raw observations)."""
+        return self.obs_rms if self.cfg.ppo.norm_obs else None
+
 
 def git_commit() -> str | None:
     """The commit of the source tree this package runs from, if it is a git checkout."""

@@ -200,7 +200,7 @@ def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int 
 
     instr, _ = embed_instructions(ck.cfg, instruction_texts(plan.benchmark, instructions))
     instr = instr if ck.cfg.use_language else None
-    obs_rms = ck.obs_rms if ck.cfg.ppo.norm_obs else None
+    obs_rms = ck.policy_obs_rms
     bar = None
     update = progress if callable(progress) else None
     if progress is True:

@@ -92,7 +92,7 @@ def _run(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | No
     n_roll = ck.cfg.env.n_roll
     counted = counting(ck, H * n_roll, progress)
     rec = replay.record(
-        counted.agent, spec, instr=instr, obs_rms=ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+        counted.agent, spec, instr=instr, obs_rms=ck.policy_obs_rms,
         horizon=H, n_roll=n_roll, deterministic=request.deterministic, seed=request.seed,
         render=render, render_every=render_every, render_quality=render_quality,
         meta={"variant": ck.cfg.variant, "checkpoint": str(ck.path),

@@ -265,7 +265,7 @@ def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instr
     with open_sampler(ck.cfg, len(both), n_workers=n_workers, horizon=horizon,
                       seed=seed) as sampler:
         res = run_meta_episodes(ck.agent, both, sampler, instr,
-                                ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+                                ck.policy_obs_rms,
                                 deterministic=deterministic, seed=seed, record_gates=True)
     n = len(specs)
 

@@ -221,7 +221,7 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
                           seed=seed) as sampler:
             res = run_meta_episodes(ck.agent, specs, sampler,
                                     instr if ck.cfg.use_language else None,
-                                    ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+                                    ck.policy_obs_rms,
                                     deterministic=deterministic, seed=seed, record_latents=True,
                                     progress=update)
     finally:

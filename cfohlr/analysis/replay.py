@@ -401,7 +401,7 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
         emb, _ = embed_instructions(ck.cfg, bench.instructions)
         instr = emb[spec.category]
     H = horizon or ck.cfg.env.horizon
-    rec = record(ck.agent, spec, instr=instr, obs_rms=ck.obs_rms if ck.cfg.ppo.norm_obs else None,
+    rec = record(ck.agent, spec, instr=instr, obs_rms=ck.policy_obs_rms,
                  horizon=H, n_roll=ck.cfg.env.n_roll, deterministic=deterministic, seed=seed,
                  render=render, camera=camera,
                  meta={"variant": ck.cfg.variant, "checkpoint": str(ck.path),
