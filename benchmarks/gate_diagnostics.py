@@ -27,8 +27,8 @@ from cfohlr.algo.belief_diagnostics import gate_metrics
 from cfohlr.language import embed_instructions
 from cfohlr.models.experts import mixture_of_experts
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import AgentStep, open_sampler, run_meta_episodes
-from cfohlr.tasks import StepResult, load_benchmark, select_tasks
+from cfohlr.rollout import AgentStep, run_meta_episodes
+from cfohlr.tasks import StepResult, load_benchmark, open_sampler, select_tasks
 
 
 def visited(ck: ckpt_io.Checkpoint, bench, instr, steps: int) -> tuple[torch.Tensor, torch.Tensor,

@@ -22,8 +22,8 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.language import embed_instructions
-from cfohlr.rollout import open_sampler, run_meta_episodes
-from cfohlr.tasks import load_benchmark, select_tasks
+from cfohlr.rollout import run_meta_episodes
+from cfohlr.tasks import load_benchmark, open_sampler, select_tasks
 
 
 def main() -> None:

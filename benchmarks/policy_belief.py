@@ -24,8 +24,8 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.language import embed_instructions
-from cfohlr.rollout import AgentStep, open_sampler, run_meta_episodes
-from cfohlr.tasks import StepResult, load_benchmark, select_tasks
+from cfohlr.rollout import AgentStep, run_meta_episodes
+from cfohlr.tasks import StepResult, load_benchmark, open_sampler, select_tasks
 
 STEPS_INTO_ROLLOUT_2 = (0, 50, 200)
 

@@ -31,8 +31,8 @@ import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.language import embed_instructions
-from cfohlr.rollout import open_sampler, run_meta_episodes
-from cfohlr.tasks import load_benchmark, select_tasks
+from cfohlr.rollout import run_meta_episodes
+from cfohlr.tasks import load_benchmark, open_sampler, select_tasks
 
 HAND_INIT = np.array([0.0, 0.6, 0.2])  # reach-v3's hand_init_pos
 

@@ -160,8 +160,8 @@ def collect(source: str, fit_per_goal: int, probe: bool, out: Path, seed: int,
     sampled actions) and, when probe, one per train and test goal (role PROBE, mean actions)."""
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.language import embed_instructions
-    from cfohlr.rollout import ScriptedPolicy, open_sampler
-    from cfohlr.tasks import load_benchmark, select_tasks
+    from cfohlr.rollout import ScriptedPolicy
+    from cfohlr.tasks import load_benchmark, open_sampler, select_tasks
     from cfohlr.tasks.goals import task_goals
 
     torch.set_num_threads(1)

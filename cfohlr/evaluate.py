@@ -196,7 +196,8 @@ def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int 
     receiving the env steps of every step. instructions: what the gate reads
     (instruction_texts)."""
     from cfohlr.language import embed_instructions
-    from cfohlr.rollout import open_sampler, run_meta_episodes
+    from cfohlr.rollout import run_meta_episodes
+    from cfohlr.tasks import open_sampler
 
     instr, _ = embed_instructions(ck.cfg, instruction_texts(plan.benchmark, instructions))
     instr = instr if ck.cfg.use_language else None

@@ -21,7 +21,6 @@ width, K experts.
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -32,12 +31,10 @@ import torch
 from torch import Tensor
 
 from cfohlr.algo.storage import MetaEpisodeStorage
-from cfohlr.experimental import oracle
 from cfohlr.tasks import Sampler, StepResult, TaskSelectionError, TaskSpec
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 
 if TYPE_CHECKING:
-    from cfohlr.config import Config
     from cfohlr.models.normalization import RunningMeanStd
 
 
@@ -469,28 +466,3 @@ def _seeded(seed: int | None, device: torch.device) -> Iterator[None]:
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed(seed)
         yield
-
-
-# --------------------------------------------------------------------------------------------
-# Samplers
-
-
-
-
-def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
-                 n_workers: int | None = None, horizon: int | None = None,
-                 n_roll: int | None = None, seed: int = 0, goal_observable: bool | None = None
-                 ) -> Sampler:
-    """A sampler for n_tasks meta-episodes laid out as the checkpoint's config says (n_envs at
-    most n_tasks; horizon and n_roll overridable, e.g. short horizons in tests; goal_observable
-    None = the config's)."""
-    B = max(1, min(n_envs or cfg.env.n_envs, n_tasks))
-    if n_workers is None:
-        # Forkserver workers cost ~1 s to start: not worth it for a handful of envs.
-        n_workers = cfg.env.n_workers if B >= 4 else 0
-    # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
-    B = math.ceil(n_tasks / math.ceil(n_tasks / B))
-    if goal_observable is None:
-        goal_observable = oracle.goal_observable(cfg.experimental.oracle)
-    return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
-                   seed, goal_observable=goal_observable)

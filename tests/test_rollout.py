@@ -9,13 +9,14 @@ import torch
 
 from cfohlr.config import preset
 from cfohlr.models.factory import build_modules
-from cfohlr.rollout import ScriptedPolicy, expert_policy, open_sampler, run_batch, run_meta_episodes
+from cfohlr.rollout import ScriptedPolicy, expert_policy, run_batch, run_meta_episodes
 from cfohlr.tasks import (
     Sampler,
     TaskSelectionError,
     find_task,
     load_benchmark,
     load_benchmark_by_name,
+    open_sampler,
     select_tasks,
 )
 

@@ -13,8 +13,7 @@ from pathlib import Path
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import gates, latents, replay
-from cfohlr.rollout import open_sampler
-from cfohlr.tasks import find_task
+from cfohlr.tasks import find_task, open_sampler
 from workbench.progress import Progress, counting
 from workbench.replay_scene import BASE_FPS
 

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr.rollout import open_sampler, run_meta_episodes, torch_threads_set
-from cfohlr.tasks import TaskSelectionError, find_task
+from cfohlr.rollout import run_meta_episodes, torch_threads_set
+from cfohlr.tasks import TaskSelectionError, find_task, open_sampler
 
 MAX_INSTRUCTION_CHARS = 2000
 """Longer instructions are cut here (and reported); the sentence model itself keeps 256 tokens."""

@@ -189,8 +189,8 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     tqdm bar (True), none, or a callable receiving the env steps of every step.
     """
     from cfohlr.language import embed_instructions
-    from cfohlr.rollout import open_sampler, run_meta_episodes
-    from cfohlr.tasks import load_benchmark
+    from cfohlr.rollout import run_meta_episodes
+    from cfohlr.tasks import load_benchmark, open_sampler
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))

@@ -389,8 +389,7 @@ def record_episode(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, *,
     "test:push-v3/3"); saved to `out` (npz) when given."""
     from cfohlr import checkpoint as ckpt_io
     from cfohlr.language import embed_instructions
-    from cfohlr.rollout import open_sampler
-    from cfohlr.tasks import find_task, load_benchmark
+    from cfohlr.tasks import find_task, load_benchmark, open_sampler
 
     ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
           else ckpt_io.load(checkpoint, device="cpu"))

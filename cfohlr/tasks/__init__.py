@@ -13,7 +13,7 @@ from cfohlr.tasks.benchmarks import (
 )
 from cfohlr.tasks.instructions import ALL_CLASSES, load_instructions
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
-from cfohlr.tasks.sampler import ACT_DIM, OBS_DIM, Sampler, SamplerError, StepResult
+from cfohlr.tasks.sampler import ACT_DIM, OBS_DIM, Sampler, SamplerError, StepResult, open_sampler
 from cfohlr.tasks.selection import TaskSelectionError, find_task, select_tasks
 
 __all__ = [
@@ -33,5 +33,6 @@ __all__ = [
     "load_benchmark",
     "load_benchmark_by_name",
     "load_instructions",
+    "open_sampler",
     "select_tasks",
 ]

@@ -20,6 +20,7 @@ this module's code, so they are started without it (_main_left_out) and no guard
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import pickle
 import signal
@@ -39,7 +40,7 @@ from metaworld.types import Task
 from cfohlr.tasks import fast_quaternion
 
 if TYPE_CHECKING:
-    from cfohlr.config import EnvConfig
+    from cfohlr.config import Config, EnvConfig
     from cfohlr.tasks.benchmarks import TaskSpec
 
 OBS_DIM = 39
@@ -694,3 +695,24 @@ class Sampler:
             for r in ready:
                 if r in sentinels:
                     self._died(sentinels[r])
+
+
+def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
+                 n_workers: int | None = None, horizon: int | None = None,
+                 n_roll: int | None = None, seed: int = 0, goal_observable: bool | None = None
+                 ) -> Sampler:
+    """A sampler for n_tasks meta-episodes laid out as the checkpoint's config says (n_envs at
+    most n_tasks; horizon and n_roll overridable, e.g. short horizons in tests; goal_observable
+    None = the config's)."""
+    B = max(1, min(n_envs or cfg.env.n_envs, n_tasks))
+    if n_workers is None:
+        # Forkserver workers cost ~1 s to start: not worth it for a handful of envs.
+        n_workers = cfg.env.n_workers if B >= 4 else 0
+    # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
+    B = math.ceil(n_tasks / math.ceil(n_tasks / B))
+    if goal_observable is None:
+        from cfohlr.experimental import oracle
+
+        goal_observable = oracle.goal_observable(cfg.experimental.oracle)
+    return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
+                   seed, goal_observable=goal_observable)
