@@ -8,7 +8,9 @@
 #
 # Environment: PRESET (ml10), BUDGET (2000000 env steps), RUNS ("variant:seed ..."),
 # LANES (2 parallel runs; each uses one torch thread for its updates), EXTRA (more
-# `cfohlr train` arguments for new runs), RUNS_DIR (runs).
+# `cfohlr train` arguments for new runs), RUNS_DIR (runs), SHIP_TO (a folder: ship each run
+# that reached the budget into SHIP_TO/NAME, evaluated on both splits with 40 goals per class;
+# where run folders do not outlive a session, the shipped copy is what can be committed).
 set -u
 PRESET=${PRESET:-ml10}
 BUDGET=${BUDGET:-2000000}
@@ -31,7 +33,13 @@ train_one() {  # variant seed
         "$CFOHLR" train --preset "$PRESET" --variant "$1" --seed "$2" --out "$out" \
             "${common[@]}" $EXTRA >> "$out.log" 2>&1
     fi
-    echo "$(date -u +%FT%TZ) $out exited with $?"
+    local status=$?
+    echo "$(date -u +%FT%TZ) $out exited with $status"
+    if [ "$status" -eq 0 ] && [ -n "${SHIP_TO:-}" ]; then
+        "$CFOHLR" ship "$out" --out "$SHIP_TO/$(basename "$out")" --split both --goals 40 --quiet \
+            >> "$out.log" 2>&1
+        echo "$(date -u +%FT%TZ) $out shipped to $SHIP_TO with $?"
+    fi
 }
 
 lane() {  # lane index: every LANES-th run of RUNS, one after another
