@@ -173,14 +173,31 @@ def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
 def objective_text(cfg: Any) -> str:
     """What the task encoder was trained on, in words, from a Config (the card's row)."""
     v = cfg.vae
-    rec = ("summed over the decoded transitions (VariBAD's convention)" if v.reconstruction == "sum"
-           else "averaged over the decoded transitions (the first reduction)")
     if not cfg.use_mixture:
         kl = ("to the previous posterior" if v.kl_to == "previous" else "to N(0, I)")
     else:
         kl = "to the mixture prior"
-    text = (f"ELBO: reconstruction {rec}, KL {kl} x {v.kl_weight:g}, {v.elbo_timesteps} ELBO "
-            f"timesteps x {v.decode_timesteps} decoded transitions")
+    weights = (f"reward x {v.reward_loss_coef:g}, state x {v.state_loss_coef:g}, KL {kl} x "
+               f"{v.kl_weight:g}")
+    if v.reduction == "sdvt":
+        text = (f"ELBO in SDVT's reduction: squared errors and KL averaged over ELBO timesteps, "
+                f"decoded transitions and meta-episodes; {weights}")
+    elif v.reduction == "varibad":
+        text = (f"ELBO in lmzintgraf/varibad's reduction: squared errors summed over ELBO "
+                f"timesteps and decoded transitions, averaged over meta-episodes, KL summed; "
+                f"{weights}")
+    else:
+        rec = ("summed over the decoded transitions (VariBAD's convention)"
+               if v.reconstruction == "sum" else
+               "averaged over the decoded transitions (the first reduction)")
+        text = f"ELBO: reconstruction {rec}, KL {kl} x {v.kl_weight:g}"
+    text += f", {v.elbo_timesteps} ELBO timesteps x {v.decode_timesteps} decoded transitions"
+    extras = [name for name, on in (
+        (f"gradient clip {v.grad_clip:g}", v.grad_clip > 0), (f"TBPTT {v.tbptt}", v.tbptt > 0),
+        ("s' in the reward decoder", cfg.reward_decoder_next_state),
+        (f"decoder dropout {cfg.decoder_dropout_rate:g}", cfg.decoder_dropout_rate > 0)) if on]
+    if extras:
+        text += "; " + ", ".join(extras)
     if cfg.use_hlc:
         text += (f"; + {v.lambda_hcr:g} HCR + {v.lambda_lcr:g} LCR ({v.contrastive_mean.replace('_', ' ')} "
                  f"mean, {v.similarity} similarity, tau {v.tau:g})")

@@ -263,6 +263,9 @@ class Trainer:
         self.vae_job: Future | None = None
         self.open_row: tuple | None = None  # progress_row's arguments while its VAE update runs
         self.state = TrainState()
+        # The commit of the code this process runs, read once: HEAD may move while a run goes
+        # on (the modules are those loaded at the start).
+        self.git_commit = ckpt_io.git_commit()
         self.saved_iteration: int | None = None
         self.stop_requested = False
         self.stop_signal: int | None = None
@@ -622,7 +625,7 @@ class Trainer:
                 "seed": self.cfg.seed, "iteration": self.state.iteration,
                 "env_steps": self.state.env_steps, "wall_time_s": round(self.state.wall_time_s, 2),
                 "device": self.cfg.device, "versions": ckpt_io.versions(),
-                "git_commit": ckpt_io.git_commit(),
+                "git_commit": self.git_commit,
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         if self.virtual_rng is not None:
             meta["virtual_rng"] = self.virtual_rng.bit_generator.state

@@ -497,6 +497,10 @@ def test_card_names_the_vae_objective(shipped: Path) -> None:
     assert "ELBO: reconstruction" in row and "KL" in row
     old = dataclasses.replace(ck.cfg, vae=dataclasses.replace(ck.cfg.vae, reconstruction="mean"))
     assert "averaged over the decoded transitions" in ship.objective_text(old)
+    # The presets' VAE (the references' settings) is named as it is reduced and weighted.
+    ref = ship.objective_text(preset("ml10"))
+    assert "SDVT's reduction" in ref and "reward x 10, state x 1000" in ref and "KL" in ref
+    assert "summed over the decoded" not in ref and "TBPTT 50" in ref and "dropout 0.7" in ref
 
 
 def test_merging_the_train_split_rewrites_the_card(shipped: Path, tmp_path: Path) -> None:

@@ -62,6 +62,15 @@ def test_smoke_trains_on_cuda_with_the_envs_on_cpu(tmp_path, variant):
     assert all(p.device.type == "cpu" for p in ck.agent.parameters())
 
 
+def test_the_checkpoint_names_the_commit_the_run_started_from(tmp_path, monkeypatch):
+    """HEAD may move while a run goes on; the modules running are those of the start."""
+    monkeypatch.setattr(ckpt_io, "git_commit", lambda: "start")
+    trainer = Trainer(smoke(1), tmp_path / "run", quiet=True)
+    monkeypatch.setattr(ckpt_io, "git_commit", lambda: "later")
+    trainer.run()
+    assert ckpt_io.read_meta(tmp_path / "run" / "checkpoint")["git_commit"] == "start"
+
+
 def test_refuses_to_overwrite_a_run_without_resume(tmp_path):
     Trainer(smoke(1), tmp_path / "r", quiet=True).run()
     with pytest.raises(RunFolderError, match="--resume"):
