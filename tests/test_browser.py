@@ -592,6 +592,14 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
         "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 5)")
     page.get_by_role("button", name="Pause", exact=True).click()
     page.wait_for_function("() => new URL(location.href).searchParams.get('frame')")
+    # Paused, the page and its URL come to name one frame and stay there. Under load the
+    # frame readout may trail the URL for a moment (once 12 against 24 after 1.5 s, with two
+    # test workers on two cores), so wait for them to agree before reading them.
+    page.wait_for_function(
+        "() => { const m = [...document.querySelectorAll('[data-testid=\"stMetric\"]')]"
+        ".find(m => m.innerText.startsWith('Frame')); const f = new URL(location.href)"
+        ".searchParams.get('frame'); return m && f && parseInt(m.innerText.split('\\n').pop())"
+        " === parseInt(f) }", timeout=15_000)
     page.wait_for_timeout(1500)
     frame = int(urllib.parse.parse_qs(urllib.parse.urlsplit(page.url).query)["frame"][0])
     assert _frame_shown(page) == frame
