@@ -701,6 +701,9 @@ def _virtual_problems(cfg: Config) -> list[str]:
             other = "ldm" if cfg.virtual_kind == "sdvt" else "sdvt"
             return [f"virtual.{name} is {other}'s setting, not {cfg.virtual_kind}'s "
                     f"(drop --virtual.{name.replace('_', '-')})"]
+    if cfg.virtual_kind == "ldm" and cfg.virtual.ratio == 0:
+        return ["virtual.ratio = 0 for ldm: it mixes at least one env per iteration (the share "
+                "is rounded, at least 1); --variant varibad is ldm with none"]
     if cfg.virtual_kind == "ldm" and cfg.env.n_envs < 2:
         return ["env.n_envs = 1: ldm mixes the latents of the other envs of an iteration, so it "
                 "needs at least 2 (--env.n-envs)"]

@@ -243,6 +243,7 @@ def test_a_resumed_virtual_run_is_bit_identical(tmp_path, variant):
                                          double_buffer=True)}, "lock-step"),
     ({"variant": "sdvt", "env": EnvConfig(backend="ray")}, "local collector"),
     ({"variant": "sdvt", "virtual": VirtualConfig(ratio=1.5)}, "virtual.ratio"),
+    ({"variant": "ldm", "virtual": VirtualConfig(ratio=0.0)}, "varibad is ldm with none"),
 ])
 def test_bad_virtual_settings_are_refused_in_one_line(changes, words):
     cfg = dataclasses.replace(preset("smoke"), **changes)
