@@ -240,16 +240,17 @@ def virtual_text(cfg: Any, folder: Path | None = None) -> str:
 
 
 def _mean_column(folder: Path, column: str) -> float | None:
-    """The mean of a progress.csv column (None without the file or the column)."""
-    import csv
+    """The mean of a progress.csv column over its finite rows (None without the file or the
+    column)."""
     import math
 
-    file = folder / "progress.csv"
-    if not file.exists():
+    from cfohlr.analysis.progress import read_progress
+
+    try:
+        values = [v for v in read_progress(folder / "progress.csv").get(column, [])
+                  if math.isfinite(v)]
+    except (FileNotFoundError, ValueError):
         return None
-    with open(file, newline="") as fh:
-        values = [float(r[column]) for r in csv.DictReader(fh) if r.get(column) not in (None, "")]
-    values = [v for v in values if math.isfinite(v)]
     return sum(values) / len(values) if values else None
 
 

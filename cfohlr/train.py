@@ -701,8 +701,7 @@ def virtual_metrics(batch: Collected) -> dict[str, float]:
     mixture envs), virtual/reward_mean (the mean decoder reward a virtual env got, NaN when
     none) and virtual/env_reward_mean (the env's own reward on those rows, NaN when none)."""
     plan, s = batch.plan, batch.storage
-    mask = torch.zeros(s.rewards.shape[1], dtype=torch.bool) if plan is None \
-        else torch.from_numpy(plan.mask)
+    mask = ~batch.real
     nan = float("nan")
     return {"virtual/frac": float(mask.float().mean()),
             "virtual/p": nan if plan is None else float(plan.probability),
