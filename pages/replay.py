@@ -33,6 +33,8 @@ CHART_FRAME = "replay-chart-frame"  # the frame the chart's cursor was drawn at
 SLIDER_N = "replay-slider-n"  # the seek slider's generation (see player)
 PENDING = "replay-pending-frame"  # a link's frame, shown once its recording is
 AUTO = "replay-auto-record"  # a link records what it names without a press of Record
+PLAYBACK = "replay-playback"  # the Play | Pause control's key prefix (see player)
+PLAYBACK_N = "replay-playback-n"  # its generation
 PAIR = "replay-pair"  # the toggle: the edited instruction's episode beside the own one's
 
 # A link (a latent point, a counterfactual) sets the widgets before they are drawn.
@@ -186,6 +188,16 @@ def _seek(key: str) -> None:
     scene.seek(int(st.session_state[key]))
 
 
+def _playback(key: str) -> None:
+    # One stateful control, not two buttons: a button's click is a one-run trigger, and one
+    # that arrived while the 0.5 s fragment was rerunning could be lost, so Pause sometimes did
+    # not hold. A value the browser keeps is sent again with the next rerun. As for the seek
+    # slider, only the current widget is the user's.
+    if key != f"{PLAYBACK}-{st.session_state.get(PLAYBACK_N, 0)}":
+        return
+    scene.play() if st.session_state[key] == "Play" else scene.pause()
+
+
 def _speed() -> None:
     scene.set_speed(float(st.session_state["replay-speed"]))
 
@@ -198,11 +210,17 @@ def player() -> None:
         st.caption("The player appears once this meta-episode is recorded.")
         return
     last = scene.n_frames - 1
-    c1, c2, c3 = st.columns([1, 1, 1.5], vertical_alignment="bottom")
-    c1.button("Play", on_click=scene.play, icon=":material/play_arrow:", key="replay-play",
-              width="stretch")
-    c2.button("Pause", on_click=scene.pause, icon=":material/pause:", key="replay-pause",
-              width="stretch")
+    c1, c3 = st.columns([2, 1.5], vertical_alignment="bottom")
+    # Drawn anew (a new key) when playback changed without the user (it reached the end, a
+    # seek paused it, the viser panel's button), so the control shows what the scene does.
+    state = "Play" if scene.playing else "Pause"
+    n = st.session_state.get(PLAYBACK_N, 0)
+    if st.session_state.get(f"{PLAYBACK}-{n}", state) != state:
+        n = st.session_state[PLAYBACK_N] = n + 1
+    key = f"{PLAYBACK}-{n}"
+    c1.segmented_control("Playback", ["Play", "Pause"], default=state, required=True, key=key,
+                         on_change=_playback, args=(key,), width="stretch",
+                         help="Play or pause the meta-episode in the 3-D scene")
     # value= always (not only the first time, through st.session_state): a slider the browser
     # draws anew starts at the value given, and without one at its minimum, which it then sent
     # back as the user's choice.

@@ -513,6 +513,13 @@ def _frame_shown(page: sync_api.Page) -> int:
         "return m ? parseInt(m.innerText.split('\\n').pop()) : -1 }"))
 
 
+def _playback(page: sync_api.Page, value: str) -> None:
+    """Choose Play or Pause on the replay's control. It is drawn anew when playback changes on
+    the server, so for a moment an old copy may be in the page beside the new one: the newest."""
+    group = page.get_by_role("radiogroup", name="Playback").last
+    group.get_by_role("radio", name=value, exact=True).click()
+
+
 def _replay_renders(page: sync_api.Page, watch: Watch) -> None:
     """The page is still there a few player updates later (a blanked page lost its heading),
     with no exception and no console error."""
@@ -537,7 +544,7 @@ def test_replay_records_plays_and_survives_every_change(
     frame.locator("canvas").first.wait_for(state="visible")
     # The page reports the viewers connected to this session's viser server.
     page.get_by_text("1 viewer connected").wait_for()
-    page.get_by_role("button", name="Play", exact=True).click()
+    _playback(page, "Play")
     # Playback runs in the workbench process; the page polls it: the frame shown moves on and
     # the seek slider follows it.
     page.wait_for_function(
@@ -547,9 +554,15 @@ def test_replay_records_plays_and_survives_every_change(
     # still be in the page beside the new one: read the newest.
     slider = page.locator("[data-testid='stSlider']").filter(has_text="Frame").last
     assert int(slider.locator("input[type=range]").input_value()) > 0
-    page.get_by_role("button", name="Pause", exact=True).click()
+    _playback(page, "Pause")
     page.wait_for_timeout(1500)
     _settled(page)
+    # Pause holds: the frame shown stays where it stopped (a lost click once kept it playing).
+    held = _frame_shown(page)
+    page.wait_for_timeout(1500)
+    assert _frame_shown(page) == held
+    assert page.get_by_role("radiogroup", name="Playback").last.get_by_role(
+        "radio", name="Pause", exact=True).is_checked()
     _no_exception(page)
     # Without a GPU the viewer says so in a notice over the scene: closed for the picture.
     notice = frame.locator("#webgl-software-rendering .mantine-Notification-closeButton")
@@ -586,11 +599,11 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     _go(page, "replay")
     if page.get_by_role("button", name="Record", exact=True).count():
         page.get_by_role("button", name="Record", exact=True).click()
-    page.get_by_role("button", name="Play", exact=True).click()
+    _playback(page, "Play")
     page.wait_for_function(
         "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
         "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 5)")
-    page.get_by_role("button", name="Pause", exact=True).click()
+    _playback(page, "Pause")
     page.wait_for_function("() => new URL(location.href).searchParams.get('frame')")
     # Paused, the page and its URL come to name one frame and stay there. Under load the
     # frame readout may trail the URL for a moment (once 12 against 24 after 1.5 s, with two

@@ -346,6 +346,11 @@ def frame_slider(at: AppTest):
     return next(s for s in at.slider if s.label == "Frame")
 
 
+def playback(at: AppTest, value: str) -> None:
+    """Choose Play or Pause on the replay's control (its key changes with its generation)."""
+    next(w for w in at.segmented_control if w.label == "Playback").set_value(value).run()
+
+
 def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> None:
     at = app("replay")
     button(at, "Record").click().run()
@@ -362,10 +367,19 @@ def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> Non
         f"rollout 2 · step {r['step']} · reward {r['reward']:.2f} · success {r['success']:.0f}")
     scene.seek(3)
     assert scene._readout.text.startswith("rollout 1 · step 3 ·")
-    button(at, "Play").click().run()
+    playback(at, "Play")
     assert scene.playing
-    button(at, "Pause").click().run()
+    playback(at, "Pause")
     assert not scene.playing
+    # Paused elsewhere (the viser panel's button, the end of the episode, a seek): the control
+    # follows, and Play plays again.
+    playback(at, "Play")
+    scene.pause()
+    at.run()
+    assert next(w for w in at.segmented_control if w.label == "Playback").value == "Pause"
+    playback(at, "Play")
+    assert scene.playing
+    playback(at, "Pause")
     at.slider(key="replay-speed").set_value(2.0).run()
     assert scene.speed == 2.0
     episode = charts(at)[-1]
@@ -382,12 +396,12 @@ def test_the_seek_slider_follows_playback(with_checkpoint: Path) -> None:
         button(at, "Record").click().run()
     scene = scene_of(at)
     at.slider(key="replay-speed").set_value(0.5).run()
-    button(at, "Play").click().run()
+    playback(at, "Play")
     _wait(lambda: scene.frame >= 5, 30, "playback")
     at.run()
     assert scene.playing, "a rerun while playing took the slider's old value for a seek"
     assert frame_slider(at).value >= 5
-    button(at, "Pause").click().run()
+    playback(at, "Pause")
     at.run()  # the page redraws once when playback stops elsewhere than the chart's cursor
     cursor = [s for s in charts(at)[-1]["layout"]["shapes"]
               if s.get("line", {}).get("color") == "crimson"]
