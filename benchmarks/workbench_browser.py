@@ -6,7 +6,10 @@ timed once per round from the user's action to what the page shows:
              the Overview's first plot is drawn (first_plot_s); the browser is already open
     gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
     export   a PNG of the Overview's chart: the click -> the file downloaded
-    replay   Record (nothing cached) -> the scene's frame on the page -> the arm drawn in it
+    replay   Record (nothing cached) -> the scene's frame on the page -> the arm drawn in it;
+             then the server's CPU share with the tab paused and playing, and how often a
+             second the page's frame readout changes while playing (the scene's own label
+             moves with the arm; the page's readout is the player's polling)
     latents  Latent space on a shipped ML10 checkpoint: arrival -> plot (its views/), then a
              cold request (test split) -> plot
 
@@ -181,10 +184,51 @@ def _red_fraction(png: bytes) -> float:
     return float(red.mean())
 
 
-def replay_record(tab, url: str, roots: Path, rounds: int) -> dict[str, list[float]]:
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _frame_shown(tab) -> int:
+    return int(tab.evaluate(
+        "() => { const m = [...document.querySelectorAll('[data-testid=\"stMetric\"]')]"
+        ".find(m => m.innerText.startsWith('Frame')); "
+        "return m ? parseInt(m.innerText.split('\\n').pop()) : -1 }"))
+
+
+def _playback(tab, value: str) -> None:
+    tab.get_by_role("radiogroup", name="Playback").last.get_by_role(
+        "radio", name=value, exact=True).click()
+
+
+def replay_costs(tab, pid: int, seconds: float = 10.0) -> dict[str, float]:
+    """On a recorded Replay page: the server's CPU share while the tab sits paused, then while
+    it plays at 1x, and how many distinct frames a second the page's readout shows then
+    (sampled every 0.1 s; bounded by the player's rerun rate)."""
+    _playback(tab, "Pause")
+    tab.wait_for_timeout(2000)
+    c0, t0 = _cpu_seconds(pid), time.perf_counter()
+    tab.wait_for_timeout(seconds * 1000)
+    paused = (_cpu_seconds(pid) - c0) / (time.perf_counter() - t0)
+    _playback(tab, "Play")
+    tab.wait_for_timeout(1000)
+    c0, t0, shown = _cpu_seconds(pid), time.perf_counter(), set()
+    while time.perf_counter() - t0 < seconds / 2:
+        shown.add(_frame_shown(tab))
+        tab.wait_for_timeout(100)
+    wall = time.perf_counter() - t0
+    playing = (_cpu_seconds(pid) - c0) / wall
+    _playback(tab, "Pause")
+    return {"paused_cpu_share": paused, "playing_cpu_share": playing,
+            "readout_updates_per_s": len(shown) / wall}
+
+
+def replay_record(tab, url: str, roots: Path, rounds: int,
+                  pid: int | None = None) -> dict[str, list[float]]:
     """Record on the Replay page (a fresh copy of the checkpoint, so nothing is cached) ->
     the 3-D scene's frame is on the page (canvas_s) -> the arm is drawn in it (arm_s: red
-    pixels over 0.5% of the frame's screenshot)."""
+    pixels over 0.5% of the frame's screenshot). With the server's pid, then replay_costs."""
     out: dict[str, list[float]] = {"record_to_canvas_s": [], "record_to_arm_s": []}
     for r in range(rounds):
         tab.goto(url + f"/?page=replay&checkpoint={roots / Path(REPLAY_CHECKPOINT).name}"
@@ -206,6 +250,9 @@ def replay_record(tab, url: str, roots: Path, rounds: int) -> dict[str, list[flo
                 break
             tab.wait_for_timeout(250)
         out["record_to_arm_s"].append(time.perf_counter() - t0)
+        if pid is not None:
+            for k, v in replay_costs(tab, pid).items():
+                out.setdefault(k, []).append(v)
     return out
 
 
@@ -265,7 +312,8 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
             if "export" in which:
                 result["png_export_s"] = png_exports(tab, server.url, rounds)
             if "replay" in which:
-                result["replay"] = replay_record(tab, server.url, roots, rounds)
+                result["replay"] = replay_record(tab, server.url, roots, rounds,
+                                                 server.proc.pid)
             if "latents" in which:
                 result["latents"] = latent_views(tab, server.url, roots, rounds)
             tab.close()

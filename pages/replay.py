@@ -35,6 +35,9 @@ PENDING = "replay-pending-frame"  # a link's frame, shown once its recording is
 AUTO = "replay-auto-record"  # a link records what it names without a press of Record
 PLAYBACK = "replay-playback"  # the Play | Pause control's key prefix (see player)
 PLAYBACK_N = "replay-playback-n"  # its generation
+PLAYER_PLAYING = "replay-player-playing"  # whether the page drew the player at its playing rate
+PLAYING_EVERY = 0.5  # s between the player's reruns while playing
+PAUSED_EVERY = 3.0  # ... and while paused or with nothing to play
 PAIR = "replay-pair"  # the toggle: the edited instruction's episode beside the own one's
 
 # A link (a latent point, a counterfactual) sets the widgets before they are drawn.
@@ -202,10 +205,13 @@ def _speed() -> None:
     scene.set_speed(float(st.session_state["replay-speed"]))
 
 
-@st.fragment(run_every=0.5)
 def player() -> None:
     """Play/pause, speed, a seek slider that follows playback, and where playback is. Light on
-    purpose (no chart): it reruns every 0.5 s, and a click waits for the rerun in progress."""
+    purpose (no chart): it reruns every PLAYING_EVERY s while playing, and a click waits for
+    the rerun in progress."""
+    if scene.playing != st.session_state.get(PLAYER_PLAYING):
+        # Its rate is set when the page draws it: from paused to playing and back, the page.
+        st.rerun(scope="app")
     if st.session_state.get(SHOWN) is None or scene.n_frames == 0:
         st.caption("The player appears once this meta-episode is recorded.")
         return
@@ -293,7 +299,10 @@ def _video(folder: Path) -> None:
 with left:
     # Set before the player runs: in this full run it must not ask for another one.
     cursor = st.session_state[CHART_FRAME] = scene.frame
-    player()
+    # Paused, the player polls slowly: a paused tab cost the server about 0.4 of a core at
+    # 2 reruns a second. It still follows the viser panel's Play and the viewers connected.
+    st.session_state[PLAYER_PLAYING] = scene.playing
+    st.fragment(player, run_every=PLAYING_EVERY if scene.playing else PAUSED_EVERY)()
     if rec is not None:
         gates_fig = cached.gate_figure(files)
         if gates_fig is None:
