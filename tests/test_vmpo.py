@@ -10,11 +10,11 @@ from torch.distributions import Normal, kl_divergence
 from cfohlr.algo.vmpo import (
     MULTIPLIER_FLOOR,
     Multipliers,
-    PopArt,
     policy_kl_parts,
     top_half_mask,
     vmpo_loss,
 )
+from cfohlr.models.normalization import PopArt
 
 
 def test_top_half_psi_and_temperature_loss_match_the_hand_values():
@@ -68,7 +68,7 @@ def test_the_multiplier_losses_push_each_alpha_by_its_constraint_and_clamp():
     with torch.no_grad():
         m.eta.fill_(-1.0)
     m.clamp_()
-    assert float(m.eta) == pytest.approx(MULTIPLIER_FLOOR)
+    assert float(m.eta.detach()) == pytest.approx(MULTIPLIER_FLOOR)
 
 
 def test_popart_keeps_each_tasks_outputs_while_it_renormalises():

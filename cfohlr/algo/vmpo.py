@@ -8,7 +8,8 @@ Per batch of N valid steps with advantages A (clamped to +-40, as the reference 
 - the temperature's loss L_eta = eta * eps_eta + eta * (logsumexp(A_top / eta) - log(N / 2));
 - the KL from the old to the new policy is split into its mean part and its covariance part, each
   with its own Lagrange multiplier: alpha * (eps - KL.detach()) + alpha.detach() * KL, averaged;
-- the value loss is 0.5 (V - R)^2 averaged, R and V PopArt-normalised per task.
+- the value loss is 0.5 (V - R)^2 averaged, R and V PopArt-normalised per task
+  (cfohlr.models.normalization.PopArt).
 The multipliers are clamped at >= 1e-8 after every step (`Multipliers.clamp_`).
 
 Shapes: N steps, A action dims, K tasks, F the value head's input width.
@@ -16,11 +17,14 @@ Shapes: N steps, A action dims, K tasks, F the value head's input width.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
 
 import torch
 from torch import Tensor, nn
+
+from cfohlr.algo.token_windows import Windows, window_returns
+from cfohlr.models.million import MillionAgent, log_prob
 
 # MILLION's values (experiments/ml10_language_instructions.py and VMPO's defaults).
 EPS_ETA = 0.1
@@ -31,14 +35,17 @@ EPS_ALPHA_SIGMA = 1e-5
 """The bound on the covariance part of the policy KL (VMPO's default)."""
 INITIAL_ETA, INITIAL_ALPHA_MU, INITIAL_ALPHA_SIGMA = 1.0, 1.0, 1.0
 """The multipliers' starting values (VMPO's defaults)."""
+LEARNING_RATE = 1e-4
+"""Adam's step size for the agent and the multipliers (Million's ML10 script)."""
+GAMMA = 0.99
+EPOCHS = 4
+"""Passes over an iteration's windows (the reference's replay ratio)."""
+MINIBATCH_WINDOWS = 128
+"""Windows of W tokens per gradient step (the reference's optimiser batch)."""
 ADVANTAGE_CLAMP = 40.0
 """Advantages are clamped to +-40 before exp (the reference: numerical stability)."""
 MULTIPLIER_FLOOR = 1e-8
 """Every multiplier is clamped at this floor after each step."""
-POPART_BETA = 1e-4
-"""PopArt's step size for the running mean and std of returns."""
-POPART_SIGMA_RANGE = (1e-2, 1e6)
-"""PopArt's std of returns is clamped to this range."""
 
 Covariance = Literal["reference", "gaussian"]
 
@@ -131,43 +138,48 @@ def vmpo_loss(log_prob: Tensor, advantage: Tensor, valid: Tensor, multipliers: M
     return VMPOTerms(policy, temperature, alpha, value_loss, mean(mu_kl), mean(sigma_kl))
 
 
-class PopArt(nn.Module):
-    """A linear value head with per-task PopArt normalisation (van Hasselt et al. 2016; the
-    reference's PopArtLayer with one output per task): it predicts normalised values, and each
-    update of a task's running mean and std of returns rescales the head so that its
-    unnormalised outputs stay as they were."""
-
-    def __init__(self, in_features: int, n_tasks: int) -> None:
-        super().__init__()
-        self.head = nn.Linear(in_features, n_tasks)
-        self.register_buffer("mu", torch.zeros(n_tasks))
-        self.register_buffer("sigma", torch.ones(n_tasks))
-
-    def forward(self, x: Tensor, task: Tensor) -> tuple[Tensor, Tensor]:
-        """x (N, F), task (N,) long -> (value (N,), normalised value (N,)); the unnormalised
-        value carries no gradient (the reference trains the normalised one)."""
-        normalised = self.head(x).gather(-1, task.unsqueeze(-1)).squeeze(-1)
-        with torch.no_grad():
-            value = normalised * self.sigma[task] + self.mu[task]
-        return value, normalised
-
-    @torch.no_grad()
-    def normalize(self, returns: Tensor, task: Tensor) -> Tensor:
-        """(returns - mu_task) / sigma_task: returns, task (N,)."""
-        return (returns - self.mu[task]) / self.sigma[task]
-
-    @torch.no_grad()
-    def update(self, returns: Tensor, task: Tensor) -> None:
-        """Move each task's mu and sigma towards the mean and std of its returns in this batch
-        (step POPART_BETA; tasks absent from the batch keep theirs), then rescale the head so
-        that its unnormalised outputs are unchanged. returns, task (N,)."""
-        old_mu, old_sigma = self.mu.clone(), self.sigma.clone()
-        for k in torch.unique(task).tolist():
-            r = returns[task == k].double()
-            batch_mu = r.mean()
-            batch_sigma = torch.sqrt((r.pow(2).mean() - batch_mu ** 2).clamp_min(0.0))
-            batch_sigma = batch_sigma.clamp(*POPART_SIGMA_RANGE)
-            self.mu[k] = float((1 - POPART_BETA) * self.mu[k] + POPART_BETA * batch_mu)
-            self.sigma[k] = float((1 - POPART_BETA) * self.sigma[k] + POPART_BETA * batch_sigma)
-        self.head.weight.mul_((old_sigma / self.sigma).unsqueeze(-1))
-        self.head.bias.copy_((old_sigma * self.head.bias + old_mu - self.mu) / self.sigma)
+def vmpo_update(agent: MillionAgent, windows: Windows, multipliers: Multipliers,
+                optimizer: torch.optim.Optimizer, gamma: float = GAMMA, epochs: int = EPOCHS,
+                minibatch: int = MINIBATCH_WINDOWS, covariance: Covariance = "reference",
+                eps_eta: float = EPS_ETA, eps_alpha_mu: float = EPS_ALPHA_MU,
+                eps_alpha_sigma: float = EPS_ALPHA_SIGMA) -> dict[str, float]:
+    """Million's learner on one iteration's windows: `epochs` passes over shuffled minibatches
+    of windows, each recomputed from its memory snapshot under the current weights; returns
+    within each window (`window_returns`, bootstrapped with the value at its last token),
+    PopArt updated per minibatch, then the V-MPO loss on the acted steps. The last token of a
+    window that does not end its stream only bootstraps. The eps are the KL bounds (Million's by
+    default). Returns the mean of each loss term over the gradient steps, and eta's."""
+    N, W = windows.reward.shape
+    last = torch.arange(W) == W - 1
+    sums: dict[str, float] = {}
+    n_steps = 0
+    for _ in range(epochs):
+        for idx in torch.randperm(N).split(minibatch):
+            w = windows.rows(idx)
+            n = len(idx)
+            out, mean, std = agent.evaluate_windows(w.tokens, w.memory)
+            task = w.task.repeat_interleave(W)
+            flat = out.reshape(n * W, -1)
+            value, _ = agent.value(flat, task)
+            returns = window_returns(w.reward, w.done, value.view(n, W)[:, -1], gamma).reshape(-1)
+            valid = (w.acted & w.real & (w.done | ~last)).reshape(-1)
+            if not bool(valid.any()):
+                continue
+            agent.value_head.update(returns[valid], task[valid])
+            _, normalised = agent.value(flat, task)  # the head was rescaled by the update
+            target = agent.value_head.normalize(returns, task)
+            mean, std = mean.reshape(n * W, -1), std.reshape(n * W, -1)
+            mu_kl, sigma_kl = policy_kl_parts(mean, std, w.mean.reshape(n * W, -1),
+                                              w.std.reshape(n * W, -1), covariance)
+            terms = vmpo_loss(log_prob(w.action.reshape(n * W, -1), mean, std),
+                              target - normalised.detach(), valid, multipliers, mu_kl, sigma_kl,
+                              normalised, target, eps_eta, eps_alpha_mu, eps_alpha_sigma)
+            optimizer.zero_grad(set_to_none=True)
+            terms.total.backward()
+            optimizer.step()
+            multipliers.clamp_()
+            for f in fields(terms):
+                sums[f.name] = sums.get(f.name, 0.0) + float(getattr(terms, f.name).detach())
+            sums["eta"] = sums.get("eta", 0.0) + float(multipliers.eta.detach())
+            n_steps += 1
+    return {k: v / max(n_steps, 1) for k, v in sums.items()}

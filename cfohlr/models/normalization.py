@@ -1,9 +1,10 @@
-"""Running normalisers of observations and rewards, kept as buffers so checkpoints hold them."""
+"""Running normalisers of observations and rewards, kept as buffers so checkpoints hold them;
+Million's per-task PopArt value head."""
 
 from __future__ import annotations
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 
 class RunningMeanStd(nn.Module):
@@ -67,3 +68,52 @@ class RewardScaler(nn.Module):
             self.ret_rms.update(discounted)
         std = torch.sqrt(self.ret_rms.var + 1e-8).to(rewards.device)
         return (rewards.to(torch.float64) / std).clamp(-self.clip, self.clip).to(rewards.dtype)
+
+
+# Million's values (yaoxt3/MILLION vmpo/popart_normalization.py).
+POPART_BETA = 1e-4
+"""PopArt's step size for the running mean and std of returns."""
+POPART_SIGMA_RANGE = (1e-2, 1e6)
+"""PopArt's std of returns is clamped to this range."""
+
+
+class PopArt(nn.Module):
+    """A linear value head with per-task PopArt normalisation (van Hasselt et al. 2016; the
+    reference's PopArtLayer with one output per task): it predicts normalised values, and each
+    update of a task's running mean and std of returns rescales the head so that its
+    unnormalised outputs stay as they were."""
+
+    def __init__(self, in_features: int, n_tasks: int) -> None:
+        super().__init__()
+        self.head = nn.Linear(in_features, n_tasks)
+        self.register_buffer("mu", torch.zeros(n_tasks))
+        self.register_buffer("sigma", torch.ones(n_tasks))
+
+    def forward(self, x: Tensor, task: Tensor) -> tuple[Tensor, Tensor]:
+        """x (N, F), task (N,) long -> (value (N,), normalised value (N,)); the unnormalised
+        value carries no gradient (the reference trains the normalised one)."""
+        normalised = self.head(x).gather(-1, task.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            value = normalised * self.sigma[task] + self.mu[task]
+        return value, normalised
+
+    @torch.no_grad()
+    def normalize(self, returns: Tensor, task: Tensor) -> Tensor:
+        """(returns - mu_task) / sigma_task: returns, task (N,)."""
+        return (returns - self.mu[task]) / self.sigma[task]
+
+    @torch.no_grad()
+    def update(self, returns: Tensor, task: Tensor) -> None:
+        """Move each task's mu and sigma towards the mean and std of its returns in this batch
+        (step POPART_BETA; tasks absent from the batch keep theirs), then rescale the head so
+        that its unnormalised outputs are unchanged. returns, task (N,)."""
+        old_mu, old_sigma = self.mu.clone(), self.sigma.clone()
+        for k in torch.unique(task).tolist():
+            r = returns[task == k].double()
+            batch_mu = r.mean()
+            batch_sigma = torch.sqrt((r.pow(2).mean() - batch_mu ** 2).clamp_min(0.0))
+            batch_sigma = batch_sigma.clamp(*POPART_SIGMA_RANGE)
+            self.mu[k] = float((1 - POPART_BETA) * self.mu[k] + POPART_BETA * batch_mu)
+            self.sigma[k] = float((1 - POPART_BETA) * self.sigma[k] + POPART_BETA * batch_sigma)
+        self.head.weight.mul_((old_sigma / self.sigma).unsqueeze(-1))
+        self.head.bias.copy_((old_sigma * self.head.bias + old_mu - self.mu) / self.sigma)
