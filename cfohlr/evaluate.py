@@ -45,6 +45,7 @@ import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import stats
+from cfohlr.progress import Progress, step_counter
 
 if TYPE_CHECKING:
     from cfohlr.tasks import Benchmark, TaskSpec
@@ -189,12 +190,11 @@ def instruction_texts(benchmark: Benchmark, mode: str = "own") -> dict[str, str]
 
 
 def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int | None = None,
-                   n_workers: int | None = None, progress: bool | Callable[[int], Any] = True,
+                   n_workers: int | None = None, count: Callable[[int], Any] | None = None,
                    instructions: str = "own") -> EvaluationRun:
     """Run the plan's meta-episodes (one per task and seed, through cfohlr.rollout) and score
-    them per class and split. progress: a tqdm bar (True), none (False), or a callable
-    receiving the env steps of every step. instructions: what the gate reads
-    (instruction_texts)."""
+    them per class and split. count: called with the env steps of every step (a
+    cfohlr.progress.step_counter). instructions: what the gate reads (instruction_texts)."""
     from cfohlr.language import embed_instructions
     from cfohlr.rollout import run_meta_episodes
     from cfohlr.tasks import open_sampler
@@ -202,42 +202,30 @@ def run_evaluation(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, *, n_envs: int 
     instr, _ = embed_instructions(ck.cfg, instruction_texts(plan.benchmark, instructions))
     instr = instr if ck.cfg.use_language else None
     obs_rms = ck.policy_obs_rms
-    bar = None
-    update = progress if callable(progress) else None
-    if progress is True:
-        from tqdm import tqdm
-
-        bar = tqdm(total=plan.env_steps, unit="step", unit_scale=True, dynamic_ncols=True,
-                   desc=f"eval {ck.meta.get('variant')} s{ck.meta.get('seed')}")
-        update = bar.update
     t0 = time.perf_counter()
     env_steps = 0
     layout: tuple[int, int] | None = None
     out_splits: dict[str, Any] = {}
     episodes: dict[str, Any] = {}
-    try:
-        for s, tasks in plan.tasks.items():
-            succ, ret, ids, seed_col = [], [], [], []
-            for seed in plan.seeds:
-                with open_sampler(ck.cfg, len(tasks), n_envs=n_envs, n_workers=n_workers,
-                                  horizon=plan.horizon, seed=seed) as sampler:
-                    res = run_meta_episodes(ck.agent, tasks, sampler, instr, obs_rms,
-                                            deterministic=plan.deterministic, seed=seed,
-                                            progress=update)
-                layout = (sampler.n_envs, sampler.n_workers)
-                env_steps += res.env_steps
-                succ.append(res.success)
-                ret.append(res.returns)
-                ids += [t.task_id for t in tasks]
-                seed_col += [seed] * len(tasks)
-            success = np.concatenate(succ)
-            returns = np.concatenate(ret)
-            out_splits[s] = _split_scores(ids, success, returns)
-            episodes[s] = {"task_id": ids, "seed": seed_col, "success": success.tolist(),
-                           "return": returns.tolist()}
-    finally:
-        if bar is not None:
-            bar.close()
+    for s, tasks in plan.tasks.items():
+        succ, ret, ids, seed_col = [], [], [], []
+        for seed in plan.seeds:
+            with open_sampler(ck.cfg, len(tasks), n_envs=n_envs, n_workers=n_workers,
+                              horizon=plan.horizon, seed=seed) as sampler:
+                res = run_meta_episodes(ck.agent, tasks, sampler, instr, obs_rms,
+                                        deterministic=plan.deterministic, seed=seed,
+                                        progress=count)
+            layout = (sampler.n_envs, sampler.n_workers)
+            env_steps += res.env_steps
+            succ.append(res.success)
+            ret.append(res.returns)
+            ids += [t.task_id for t in tasks]
+            seed_col += [seed] * len(tasks)
+        success = np.concatenate(succ)
+        returns = np.concatenate(ret)
+        out_splits[s] = _split_scores(ids, success, returns)
+        episodes[s] = {"task_id": ids, "seed": seed_col, "success": success.tolist(),
+                       "return": returns.tolist()}
     return EvaluationRun(out_splits, episodes, env_steps, time.perf_counter() - t0, layout)
 
 
@@ -277,14 +265,14 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
                         classes: Sequence[str] | None = None, horizon: int | None = None,
                         n_envs: int | None = None, n_workers: int | None = None,
                         benchmark: str | None = None, device: str = "cpu",
-                        progress: bool | Callable[[int], Any] = True, write: bool = True,
+                        progress: bool | Progress | None = True, write: bool = True,
                         command: str | None = None,
                         instructions: Sequence[str] = ()) -> dict[str, Any]:
     """Evaluate one checkpoint; returns the eval dict (stored as its own file in evals/ when
     write, see store_evaluation; an existing eval.json is never replaced). goals: instances
     per class (the first `goals`; clamped to what a class has, with a note); seeds: evaluation
     seeds (policy noise when not deterministic). progress: a tqdm bar (True), none (False), or
-    a callable receiving the env steps of every step.
+    a cfohlr.progress.Progress receiving the fraction done (the ablations' runs included).
     instructions: INSTRUCTION_ABLATIONS to run too, on the same tasks, beside the own
     instructions (eval.json's "instructions")."""
     ck = checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint) else ckpt_io.load(checkpoint,
@@ -298,16 +286,20 @@ def evaluate_checkpoint(checkpoint: str | Path | ckpt_io.Checkpoint, *, split: s
                            classes=classes, horizon=horizon, benchmark=benchmark)
     for mode in ablations:
         instruction_texts(plan.benchmark, mode)  # a one-line error before anything runs
-    run = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress)
-    report = assemble_report(ck, plan, run, n_envs=n_envs, n_workers=n_workers, command=command)
-    if ablations:
-        report["instructions"] = {}
-        for mode in ablations:
-            other = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, progress=progress,
-                                   instructions=mode)
-            report["instructions"][mode] = {"description": INSTRUCTION_DESCRIPTIONS[mode],
-                                            "splits": other.splits, "episodes": other.episodes}
-            report["timing"]["env_steps"] += int(other.env_steps)
+    desc = f"eval {ck.meta.get('variant')} s{ck.meta.get('seed')}"
+    with step_counter(progress, plan.env_steps * (1 + len(ablations)), desc) as count:
+        run = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, count=count)
+        report = assemble_report(ck, plan, run, n_envs=n_envs, n_workers=n_workers,
+                                 command=command)
+        if ablations:
+            report["instructions"] = {}
+            for mode in ablations:
+                other = run_evaluation(ck, plan, n_envs=n_envs, n_workers=n_workers, count=count,
+                                       instructions=mode)
+                report["instructions"][mode] = {"description": INSTRUCTION_DESCRIPTIONS[mode],
+                                                "splits": other.splits,
+                                                "episodes": other.episodes}
+                report["timing"]["env_steps"] += int(other.env_steps)
     report = validate_eval(report)
     if write:
         store_evaluation(ck.path, report)

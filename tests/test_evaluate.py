@@ -27,6 +27,7 @@ from cfohlr.evaluate import (
     write_eval,
 )
 from cfohlr.models.factory import build_modules
+from cfohlr.progress import UPDATES, step_counter
 from cfohlr.stats import bootstrap_interval, iqm, summarize, t_interval
 
 
@@ -289,11 +290,26 @@ def test_command_line_reports_bad_input_without_a_traceback(tmp_path, capsys):
     assert "trained on smoke" in capsys.readouterr().err
 
 
-def test_progress_callback_counts_the_env_steps(ckpt):
+def test_progress_reports_the_fraction_of_the_plan_done(ckpt):
     seen = []
     r = evaluate_checkpoint(ckpt, split="test", goals=3, horizon=4, progress=seen.append,
                             write=False)
-    assert sum(seen) == 3 * 2 * 4 == r["timing"]["env_steps"]
+    assert r["timing"]["env_steps"] == 3 * 2 * 4
+    assert seen == sorted(seen) and seen[-1] == 1.0 and seen.count(1.0) == 1
+
+
+def test_step_counter_throttles_and_always_ends_at_one():
+    seen: list[float] = []
+    with step_counter(seen.append, 10_000) as count:
+        for _ in range(1000):
+            count(10)
+    assert len(seen) == UPDATES and seen[-1] == 1.0
+    short: list[float] = []
+    with step_counter(short.append, 100) as count:
+        count(30)  # a plan that ran fewer steps than announced
+    assert short[-1] == 1.0
+    with step_counter(False, 100) as count:
+        assert count is None
 
 
 # ---------------------------------------------------------------- instruction ablations
@@ -331,8 +347,12 @@ def test_instruction_ablations_are_reported_beside_the_own(tmp_path):
     meta = {**sizes, "variant": "cfohlr", "benchmark": "smoke", "seed": 0, "iteration": 1,
             "env_steps": 960, "wall_time_s": 1.0}
     path = ckpt_io.save(tmp_path / "gated", cfg, meta, agent, obs_rms, scaler)
-    report = evaluate_checkpoint(path, split="test", goals=2, horizon=5, progress=False,
+    seen: list[float] = []
+    report = evaluate_checkpoint(path, split="test", goals=2, horizon=5, progress=seen.append,
                                  write=True, instructions=["constant"])
+    # One fraction over both runs: half-way when the own instructions' run ends.
+    assert seen == sorted(seen) and seen[-1] == 1.0 and seen.count(1.0) == 1
+    assert min(seen, key=lambda f: abs(f - 0.5)) == pytest.approx(0.5, abs=0.05)
     again = read_eval(path)
     assert set(again["instructions"]) == {"constant"}
     block = again["instructions"]["constant"]["splits"]["test"]

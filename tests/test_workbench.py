@@ -25,7 +25,6 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import preset
 from cfohlr.models.factory import build_modules
 from workbench import checkpoints, exports, training
-from workbench.progress import CountingAgent
 
 ROOT = Path(__file__).resolve().parent.parent
 APP = str(ROOT / "workbench" / "app.py")
@@ -567,21 +566,6 @@ def test_discovery_skips_hidden_folders_and_labels_runs(tmp_path: Path) -> None:
     assert checkpoints.label(found[0], (tmp_path / "runs",)) == "runs/a"
     card = checkpoints.card(found[0])
     assert dict(card.rows())["env steps"] == "640"
-
-
-def test_counting_agent_reports_progress_and_forwards() -> None:
-    class Agent:
-        latent_dim = 3
-
-        def act(self, obs, *args, **kwargs):
-            return "acted"
-
-    seen: list[float] = []
-    agent = CountingAgent(Agent(), total_steps=40, progress=seen.append, updates=4)
-    for _ in range(10):
-        assert agent.act(np.zeros((4, 39))) == "acted"
-    assert agent.latent_dim == 3 and agent.steps == 40
-    assert seen[-1] == 1.0 and seen == sorted(seen)
 
 
 def test_html_export_always_works_and_static_ones_need_chromium() -> None:

@@ -21,8 +21,8 @@ import streamlit as st
 
 from cfohlr.analysis import figures, gates, latents
 from cfohlr.analysis.replay import Recording
+from cfohlr.progress import Progress
 from workbench import checkpoints, evaluation, session
-from workbench.progress import Progress, counting
 
 # ------------------------------------------------------------------------------ latents
 
@@ -50,11 +50,9 @@ def latent_episodes(folder: Path, request: LatentRequest) -> int:
 def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
                ) -> latents.LatentSet:
     """collect_latents (cached on disk beside the checkpoint), with a progress callback."""
-    ck = session.load(folder)
-    n = latent_episodes(folder, request)
-    counted = counting(ck, n * ck.cfg.env.meta_episode_len, progress)
-    return latents.collect_latents(counted, split=request.split, goals=request.goals,
-                                   deterministic=request.deterministic, seed=request.seed)
+    return latents.collect_latents(session.load(folder), split=request.split,
+                                   goals=request.goals, deterministic=request.deterministic,
+                                   seed=request.seed, progress=progress)
 
 
 def latents_cached(folder: Path, request: LatentRequest) -> bool:
@@ -198,9 +196,7 @@ def counterfactual(folder: Path, task: str, instruction: str, goals: int,
     """The task's goals run with their own and with `instruction` (not cached: a button runs it)."""
     ck = session.load(folder)
     gates.require_gate(ck)
-    n_tasks = 2 * (1 if "/" in task.split(":")[-1] else goals)
-    counted = counting(ck, n_tasks * ck.cfg.env.meta_episode_len, progress)
-    return gates.counterfactual(counted, task, instruction, goals=goals,
+    return gates.counterfactual(ck, task, instruction, goals=goals, progress=progress,
                                 encoder=gates.load_encoder(ck.cfg.model.sentence_encoder))
 
 

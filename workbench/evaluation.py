@@ -31,9 +31,9 @@ from cfohlr.evaluate import (
     run_folder,
     store_evaluation,
 )
+from cfohlr.progress import Progress
 from cfohlr.report.formatting import fmt_interval
 from workbench.checkpoints import label
-from workbench.progress import Progress, counting
 
 METRICS = {"rollout 1": ("success", 0), "rollout 2": ("success", 1), "max": ("success_max", None)}
 """Bar-chart metrics: rollout 1 is zero-shot, max is success in either rollout."""
@@ -213,27 +213,15 @@ def comparison_figure(summaries_: Sequence[dict[str, Any]], split: str,
     return fig
 
 
-def total_steps(ck: ckpt_io.Checkpoint, split: str, goals: int, n_seeds: int,
-                horizon: int | None = None) -> int:
-    """Env steps an evaluation will take (for its progress bar)."""
-    from cfohlr.tasks import load_benchmark, select_tasks
-
-    bench = load_benchmark(ck.cfg.env)
-    splits = ["train", "test"] if split == "both" else [split]
-    n_tasks = sum(len(select_tasks(bench, s, None, goals)) for s in splits)
-    return n_tasks * n_seeds * (horizon or ck.cfg.env.horizon) * ck.cfg.env.n_roll
-
-
 def run_evaluation(ck: ckpt_io.Checkpoint, *, split: str, goals: int, seeds: Sequence[int],
                    deterministic: bool = True, horizon: int | None = None,
                    progress: Progress | None = None) -> tuple[dict[str, Any], Path]:
     """evaluate_checkpoint with a progress callback; the report is stored as its own file
     (cfohlr.evaluate.store_evaluation), never over an existing eval.json. Returns the report
     and its file."""
-    total = total_steps(ck, split, goals, len(seeds), horizon)
-    report = evaluate_checkpoint(counting(ck, total, progress), split=split, goals=goals,
-                                 seeds=list(seeds), deterministic=deterministic, horizon=horizon,
-                                 progress=False, write=False,
+    report = evaluate_checkpoint(ck, split=split, goals=goals, seeds=list(seeds),
+                                 deterministic=deterministic, horizon=horizon,
+                                 progress=progress or False, write=False,
                                  command="workbench Evaluation page")
     return report, store_evaluation(ck.path, report)
 

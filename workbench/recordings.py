@@ -13,8 +13,8 @@ from pathlib import Path
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import gates, latents, replay
+from cfohlr.progress import Progress
 from cfohlr.tasks import find_task, open_sampler
-from workbench.progress import Progress, counting
 from workbench.replay_scene import BASE_FPS
 
 
@@ -89,16 +89,16 @@ def _run(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | No
         instr, text = emb[0], clean[0]
     H = request.horizon or ck.cfg.env.horizon
     n_roll = ck.cfg.env.n_roll
-    counted = counting(ck, H * n_roll, progress)
     rec = replay.record(
-        counted.agent, spec, instr=instr, obs_rms=ck.policy_obs_rms,
+        ck.agent, spec, instr=instr, obs_rms=ck.policy_obs_rms,
         horizon=H, n_roll=n_roll, deterministic=request.deterministic, seed=request.seed,
         render=render, render_every=render_every, render_quality=render_quality,
         meta={"variant": ck.cfg.variant, "checkpoint": str(ck.path),
               "env_steps": ck.meta.get("env_steps"), "instruction": text,
               "original_instruction": original},
         sampler_factory=lambda: open_sampler(ck.cfg, 1, n_envs=1, n_workers=0, horizon=H,
-                                             seed=request.seed))
+                                             seed=request.seed),
+        progress=progress)
     return rec
 
 

@@ -16,8 +16,8 @@ from typing import Any
 import streamlit as st
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.progress import Progress
 from workbench import checkpoints, navigation
-from workbench.progress import Progress
 from workbench.replay_scene import ReplayScene, ScenePool, bind_address
 from workbench.training import TrainingJob
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.progress import Progress, step_counter
 from cfohlr.rollout import run_meta_episodes, torch_threads_set
 from cfohlr.tasks import TaskSelectionError, find_task, open_sampler
 
@@ -241,10 +242,11 @@ class Counterfactual:
 
 def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instruction: str, *,
                    goals: int = 1, deterministic: bool = True, horizon: int | None = None,
-                   seed: int = 0, n_workers: int | None = None, encoder: Any = None
-                   ) -> Counterfactual:
+                   seed: int = 0, n_workers: int | None = None, encoder: Any = None,
+                   progress: bool | Progress | None = None) -> Counterfactual:
     """Run `task` ("push-v3/3", or a class name for its first `goals` instances) with its own
-    instruction and with `instruction`, side by side (same goals, same seed)."""
+    instruction and with `instruction`, side by side (same goals, same seed). progress: as
+    cfohlr.progress describes."""
     from cfohlr.language import embed_instructions
     from cfohlr.tasks import load_benchmark
 
@@ -262,11 +264,13 @@ def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instr
     instr = torch.cat([torch.stack([own[t.category] for t in specs]),
                        emb_new.expand(len(specs), -1)])
     both = specs + specs
-    with open_sampler(ck.cfg, len(both), n_workers=n_workers, horizon=horizon,
-                      seed=seed) as sampler:
-        res = run_meta_episodes(ck.agent, both, sampler, instr,
-                                ck.policy_obs_rms,
-                                deterministic=deterministic, seed=seed, record_gates=True)
+    H = horizon or ck.cfg.env.horizon
+    with (step_counter(progress, len(both) * H * ck.cfg.env.n_roll, "counterfactual") as count,
+          open_sampler(ck.cfg, len(both), n_workers=n_workers, horizon=horizon,
+                       seed=seed) as sampler):
+        res = run_meta_episodes(ck.agent, both, sampler, instr, ck.policy_obs_rms,
+                                deterministic=deterministic, seed=seed, record_gates=True,
+                                progress=count)
     n = len(specs)
 
     def split(a: np.ndarray) -> np.ndarray:  # rows: original, counterfactual

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr.progress import Progress, step_counter
 
 # Reading a cached LatentSet and embedding it (the figures) import no torch or Meta-World; the
 # functions that collect latents import cfohlr.rollout, cfohlr.tasks and cfohlr.language.
@@ -162,7 +163,7 @@ def latents_stored(ck: ckpt_io.Checkpoint, **request: Any) -> bool:
     return (Path(ck.path) / VIEWS_DIR / file.name).exists() or file.exists()
 
 
-def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Callable[[int], Any] = False,
+def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Progress | None = False,
                        cache: bool = True) -> Path:
     """Collect DEFAULT_VIEW's latents (from disk when stored and `cache`) and write them to
     CHECKPOINT/views/, where a shipped checkpoint carries them. Returns the file."""
@@ -178,7 +179,7 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
                     classes: Sequence[str] | None = None, goals: int | None = 5,
                     deterministic: bool = True, horizon: int | None = None, seed: int = 0,
                     n_envs: int | None = None, n_workers: int | None = None,
-                    cache: bool = True, progress: bool | Callable[[int], Any] = False
+                    cache: bool = True, progress: bool | Progress | None = False
                     ) -> LatentSet:
     """Run one meta-episode per task and keep z_t at every step.
 
@@ -208,25 +209,12 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
             if stored == file:
                 file.unlink(missing_ok=True)
     instr, _ = embed_instructions(ck.cfg, bench.instructions)
-    bar = None
-    update = progress if callable(progress) else None
-    if progress is True:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(specs) * H * ck.cfg.env.n_roll, unit="step", unit_scale=True,
-                   desc="latents")
-        update = bar.update
-    try:
-        with open_sampler(ck.cfg, len(specs), n_envs=n_envs, n_workers=n_workers, horizon=H,
-                          seed=seed) as sampler:
-            res = run_meta_episodes(ck.agent, specs, sampler,
-                                    instr if ck.cfg.use_language else None,
-                                    ck.policy_obs_rms,
-                                    deterministic=deterministic, seed=seed, record_latents=True,
-                                    progress=update)
-    finally:
-        if bar is not None:
-            bar.close()
+    with (step_counter(progress, len(specs) * H * ck.cfg.env.n_roll, "latents") as count,
+          open_sampler(ck.cfg, len(specs), n_envs=n_envs, n_workers=n_workers, horizon=H,
+                       seed=seed) as sampler):
+        res = run_meta_episodes(ck.agent, specs, sampler, instr if ck.cfg.use_language else None,
+                                ck.policy_obs_rms, deterministic=deterministic, seed=seed,
+                                record_latents=True, progress=count)
     probs = None
     if ck.agent.n_components > 1 and res.feats is not None:
         # The feature layout [mean (L), logvar (L), q(y | h) (K)] (task_encoder.py).

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from cfohlr.progress import Progress, step_counter
+
 # Only numpy at import time: load_recording must work where MuJoCo, metaworld or torch are not
 # installed (a viewer machine); the recording side imports them when it runs.
 if TYPE_CHECKING:
@@ -334,13 +336,14 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
            seed: int = 0, render: tuple[int, int] | None = None, camera: str = "corner",
            render_every: int = 1, render_quality: str = "full",
            meta: dict[str, Any] | None = None,
-           sampler_factory: Callable[[], Sampler] | None = None) -> Recording:
+           sampler_factory: Callable[[], Sampler] | None = None,
+           progress: bool | Progress | None = None) -> Recording:
     """Record one meta-episode of `agent` (an Agent or a rollout.ScriptedPolicy) on `task`.
 
     instr (D,) or (1, D) the instruction embedding (None for variants without a gate);
     render (height, width) also renders every render_every-th frame from `camera` (needs
     MUJOCO_GL; with a software OpenGL about 0.3 s a frame at render_quality "full", 0.03 s at
-    "fast": RENDER_QUALITIES).
+    "fast": RENDER_QUALITIES). progress: as cfohlr.progress describes.
     """
     import torch
 
@@ -360,11 +363,12 @@ def record(agent: Any, task: TaskSpec, *, instr: torch.Tensor | None = None,
                              "n_workers=0)")
         rec = _Recorder(sampler, latent_dim, render, camera, render_every, render_quality)
         try:
-            res = run_meta_episodes(agent, [task], sampler, rows, obs_rms,
-                                    deterministic=deterministic, seed=seed,
-                                    record_gates=rows is not None,
-                                    on_reset=lambda obs: rec.on_reset(obs, prior_z),
-                                    on_step=rec.on_step)
+            with step_counter(progress, sampler.horizon * sampler.n_roll, "record") as count:
+                res = run_meta_episodes(agent, [task], sampler, rows, obs_rms,
+                                        deterministic=deterministic, seed=seed,
+                                        record_gates=rows is not None,
+                                        on_reset=lambda obs: rec.on_reset(obs, prior_z),
+                                        on_step=rec.on_step, progress=count)
         finally:
             rec.close()
     a = rec.arrays()
