@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -81,11 +82,29 @@ def test_smoke_and_dispatch():
 
 def test_same_seed_same_tasks_other_seed_other_tasks():
     a = load_benchmark_by_name("ml1", ml1_class="push-v3", seed=3)
-    fresh = benchmarks_mod._metaworld_benchmark.__wrapped__("ml1", "push-v3", 3)  # not cached
+    fresh = benchmarks_mod._build("ml1", "push-v3", 3)  # neither cache
     c = load_benchmark_by_name("ml1", ml1_class="push-v3", seed=4)
     assert [t.task for t in a.train_tasks] == list(fresh.train_tasks)
     assert [t.task for t in a.test_tasks] == list(fresh.test_tasks)
     assert [t.task for t in a.train_tasks] != [t.task for t in c.train_tasks]
+
+
+def test_a_built_benchmark_is_kept_on_disk_and_a_torn_file_is_built_anew(tmp_path, monkeypatch):
+    monkeypatch.setenv("CFOHLR_CACHE_DIR", str(tmp_path))
+    built = benchmarks_mod._build("ml1", "reach-v3", 5)
+    benchmarks_mod._metaworld_benchmark.cache_clear()
+    try:
+        assert benchmarks_mod._metaworld_benchmark("ml1", "reach-v3", 5) == built
+        (file,) = tmp_path.glob("metaworld-*-ml1-reach-v3-seed5.npz")
+        assert benchmarks_mod._read(file) == built  # what the next process reads
+        file.write_bytes(file.read_bytes()[:-200])  # torn
+        with pytest.raises((ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile)):
+            benchmarks_mod._read(file)
+        benchmarks_mod._metaworld_benchmark.cache_clear()
+        assert benchmarks_mod._metaworld_benchmark("ml1", "reach-v3", 5) == built
+        assert benchmarks_mod._read(file) == built  # rewritten
+    finally:
+        benchmarks_mod._metaworld_benchmark.cache_clear()
 
 
 def test_unknown_names_list_valid_ones():

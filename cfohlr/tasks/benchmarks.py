@@ -6,12 +6,19 @@ built by metaworld's own benchmark classes (goal hidden), so a seed fixes the go
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
+import importlib.metadata
+import os
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import metaworld
+import numpy as np
 from metaworld.types import Task
 
 from cfohlr.tasks.instructions import ALL_CLASSES, load_instructions
@@ -93,17 +100,94 @@ def _check_class(name: str) -> str:
     return name
 
 
-@functools.lru_cache(maxsize=8)
-def _metaworld_benchmark(kind: str, env_name: str, seed: int) -> metaworld.Benchmark:
-    # Building is slow (ML10 ~9 s, ML45 ~31 s: metaworld resets every env 50 times), so a
-    # process builds each (kind, class, seed) once.
+@dataclass(frozen=True)
+class MetaWorldSet:
+    """What cfohlr reads of a metaworld benchmark: its classes and tasks, train and test."""
+
+    train_classes: tuple[str, ...]
+    test_classes: tuple[str, ...]
+    train_tasks: tuple[Task, ...]
+    test_tasks: tuple[Task, ...]
+
+
+def _build(kind: str, env_name: str, seed: int) -> MetaWorldSet:
     if kind == "ml1":
-        return metaworld.ML1(env_name, seed=seed)
-    if kind == "ml10":
-        return metaworld.ML10(seed=seed)
-    if kind == "ml45":
-        return metaworld.ML45(seed=seed)
-    raise AssertionError(kind)
+        mw = metaworld.ML1(env_name, seed=seed)
+    elif kind == "ml10":
+        mw = metaworld.ML10(seed=seed)
+    elif kind == "ml45":
+        mw = metaworld.ML45(seed=seed)
+    else:
+        raise AssertionError(kind)
+    return MetaWorldSet(tuple(mw.train_classes), tuple(mw.test_classes), tuple(mw.train_tasks),
+                        tuple(mw.test_tasks))
+
+
+def cache_dir() -> Path:
+    """Where built benchmarks are kept between processes: $CFOHLR_CACHE_DIR, else
+    ~/.cache/cfohlr."""
+    return Path(os.environ.get("CFOHLR_CACHE_DIR") or Path.home() / ".cache" / "cfohlr")
+
+
+def _cache_file(kind: str, env_name: str, seed: int) -> Path:
+    version = importlib.metadata.version("metaworld")
+    return cache_dir() / f"metaworld-{version}-{kind}-{env_name or 'all'}-seed{seed}.npz"
+
+
+def _write(file: Path, built: MetaWorldSet) -> None:
+    """The set as arrays (no pickle of ours: the tasks' data are metaworld's own bytes), written
+    atomically, with a digest that a torn or edited file fails."""
+    arrays: dict[str, np.ndarray] = {}
+    digest = hashlib.sha256()
+    for split in ("train", "test"):
+        tasks = getattr(built, f"{split}_tasks")
+        data = b"".join(t.data for t in tasks)
+        digest.update(data)
+        arrays[f"{split}_names"] = np.array([t.env_name for t in tasks])
+        arrays[f"{split}_lengths"] = np.array([len(t.data) for t in tasks], np.int64)
+        arrays[f"{split}_data"] = np.frombuffer(data, np.uint8)
+        arrays[f"{split}_classes"] = np.array(getattr(built, f"{split}_classes"))
+    arrays["sha256"] = np.array(digest.hexdigest())
+    file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, file)
+
+
+def _read(file: Path) -> MetaWorldSet:
+    """The set _write stored; ValueError when the file does not hold one intact."""
+    with np.load(file, allow_pickle=False) as z:
+        digest, parts = hashlib.sha256(), {}
+        for split in ("train", "test"):
+            data = z[f"{split}_data"].tobytes()
+            digest.update(data)
+            ends = np.cumsum(z[f"{split}_lengths"])
+            starts = ends - z[f"{split}_lengths"]
+            parts[f"{split}_tasks"] = tuple(
+                Task(env_name=str(n), data=data[a:b])
+                for n, a, b in zip(z[f"{split}_names"], starts, ends, strict=True))
+            parts[f"{split}_classes"] = tuple(str(c) for c in z[f"{split}_classes"])
+        if digest.hexdigest() != str(z["sha256"]):
+            raise ValueError(f"{file} does not match its digest")
+    return MetaWorldSet(**parts)
+
+
+@functools.lru_cache(maxsize=8)
+def _metaworld_benchmark(kind: str, env_name: str, seed: int) -> MetaWorldSet:
+    # Building is slow (ML10 ~9 s, ML45 ~31 s idle, 55 s for ML10 beside two trainings:
+    # metaworld resets every env 50 times), so a process builds each (kind, class, seed) once
+    # and keeps it on disk for the next (metaworld's version in the name). A file that cannot
+    # be read is built anew; one that cannot be written is only a slower next start.
+    file = _cache_file(kind, env_name, seed)
+    try:
+        return _read(file)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        pass
+    built = _build(kind, env_name, seed)
+    with contextlib.suppress(OSError):
+        _write(file, built)
+    return built
 
 
 def _specs(
