@@ -214,6 +214,26 @@ def resolve(path: str | Path) -> Path:
     return recover(path)
 
 
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """What a checkpoint folder says of itself without loading its weights (no torch): enough
+    to name its caches and the views shipped beside it."""
+
+    path: Path
+    cfg: Config
+    meta: dict[str, Any]
+
+
+def describe(path: str | Path) -> CheckpointInfo:
+    """The folder's config and meta.json, checked as load checks them; raises CheckpointError."""
+    path = resolve(path)
+    meta = read_meta(path)
+    try:
+        return CheckpointInfo(path, read_config(path), meta)
+    except ConfigFileError as e:
+        raise CheckpointError(str(e)) from None
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
     """meta.json of a checkpoint (or run) folder, checked for format; raises CheckpointError."""
     path = resolve(path)

@@ -181,6 +181,31 @@ def test_the_overview_imports_no_torch_or_metaworld(with_checkpoint: Path) -> No
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
 
 
+def test_a_stored_latent_view_shows_without_loading_the_weights(
+        with_checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 36: a view on disk (shipped in views/, or cached) is drawn on arrival without
+    torch: the page reads the checkpoint's config and meta, not its agent."""
+    import shutil
+
+    from cfohlr.analysis.latents import store_default_view
+
+    copy = tmp_path / "shipped" / with_checkpoint.name  # the shared fixture stays without views
+    shutil.copytree(with_checkpoint, copy, ignore=shutil.ignore_patterns("cache", "views"))
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(copy.parent))
+    store_default_view(ckpt_io.load(copy, device="cpu"))
+    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
+            f"at = AppTest.from_file({APP!r}, default_timeout=120)\n"
+            "at.query_params['page'] = 'latents'\n"
+            "at.run()\n"
+            "assert not at.exception, at.exception[0].message\n"
+            "assert any(m.label == 'Points' for m in at.metric), 'no view drawn'\n"
+            "print(json.dumps('torch' in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env=os.environ.copy(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) is False
+
+
 def test_progress_text_estimates_the_time_left() -> None:
     from workbench.session import progress_text
 

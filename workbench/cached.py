@@ -43,22 +43,24 @@ def latent_episodes(folder: Path, request: LatentRequest) -> int:
     """How many meta-episodes the request runs (one per task)."""
     from cfohlr.tasks import load_benchmark, select_tasks
 
-    ck = session.load(folder)
+    ck = session.describe(folder)
     return len(select_tasks(load_benchmark(ck.cfg.env), request.split, None, request.goals))
 
 
 def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
                ) -> latents.LatentSet:
-    """collect_latents (cached on disk beside the checkpoint), with a progress callback."""
-    return latents.collect_latents(session.load(folder), split=request.split,
-                                   goals=request.goals, deterministic=request.deterministic,
-                                   seed=request.seed, progress=progress)
+    """collect_latents (cached on disk beside the checkpoint), with a progress callback. A view
+    on disk is read without loading the weights (a shipped one shows on arrival)."""
+    ck = session.describe(folder) if latents_cached(folder, request) else session.load(folder)
+    return latents.collect_latents(ck, split=request.split, goals=request.goals,
+                                   deterministic=request.deterministic, seed=request.seed,
+                                   progress=progress)
 
 
 def latents_cached(folder: Path, request: LatentRequest) -> bool:
     """Whether the request's latents are on disk already, shipped or cached (showing them runs
     nothing)."""
-    return latents.latents_stored(session.load(folder), split=request.split,
+    return latents.latents_stored(session.describe(folder), split=request.split,
                                   goals=request.goals, deterministic=request.deterministic,
                                   seed=request.seed)
 

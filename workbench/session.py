@@ -57,6 +57,18 @@ def load(path: str | Path) -> ckpt_io.Checkpoint:
     return _load(str(folder), checkpoints.stamp(folder))
 
 
+@st.cache_resource(max_entries=16, show_spinner=False)
+def _describe(path: str, stamp: float) -> ckpt_io.CheckpointInfo:
+    return ckpt_io.describe(path)
+
+
+def describe(path: str | Path) -> ckpt_io.CheckpointInfo:
+    """checkpoint.describe (its config and meta, no weights, no torch), once per folder and save:
+    what a page needs to find the views and caches stored beside a checkpoint."""
+    folder = ckpt_io.resolve(path)
+    return _describe(str(folder), checkpoints.stamp(folder))
+
+
 @st.cache_data(max_entries=64, show_spinner=False)
 def _card(path: str, stamp: float, eval_stamp: float) -> checkpoints.Card:
     return checkpoints.card(path)

@@ -14,15 +14,18 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.progress import Progress, step_counter
-from cfohlr.rollout import run_meta_episodes, torch_threads_set
 from cfohlr.tasks import TaskSelectionError, find_task, open_sampler
+
+# torch and the acting loop are imported where they are used: a page that only shows stored
+# views (the latent space on arrival) imports this module without paying for torch.
+if TYPE_CHECKING:
+    import torch
 
 MAX_INSTRUCTION_CHARS = 2000
 """Longer instructions are cut here (and reported); the sentence model itself keeps 256 tokens."""
@@ -38,6 +41,8 @@ class InstructionError(ValueError):
 
 def require_gate(ck: ckpt_io.Checkpoint) -> None:
     """Raise GateUnavailableError unless the checkpoint's agent gates experts by language."""
+    import torch
+
     if not ck.cfg.use_language or ck.agent.gate_weights(torch.zeros(1, ck.agent.instr_dim)) is None:
         raise GateUnavailableError(
             f"variant {ck.cfg.variant!r} has no instruction gate (its policy is one MLP on "
@@ -88,6 +93,8 @@ def embed(ck: ckpt_io.Checkpoint, texts: Sequence[str], encoder: Any = None,
         clean.append(c)
         name = names[i] if names is not None else f"text {i}"
         notes += [f"{name}: {x}" if len(texts) > 1 else x for x in n]
+    from cfohlr.rollout import torch_threads_set
+
     with warnings.catch_warnings(record=True) as caught, torch_threads_set(1):
         warnings.simplefilter("always")
         emb = encoder.encode(clean)
@@ -135,16 +142,19 @@ def _load(checkpoint: str | Path | ckpt_io.Checkpoint) -> ckpt_io.Checkpoint:
     return ckpt_io.load(checkpoint, device="cpu")
 
 
-@torch.no_grad()
 def instruction_gates(checkpoint: str | Path | ckpt_io.Checkpoint, texts: Sequence[str],
                       labels: Sequence[str] | None = None, encoder: Any = None) -> GateTable:
     """Gate weights for arbitrary (e.g. edited) instructions."""
+    import torch
+
+    from cfohlr.rollout import torch_threads_set
+
     ck = _load(checkpoint)
     require_gate(ck)
     if not texts:
         raise InstructionError("no instructions given")
     emb, clean, notes = embed(ck, texts, encoder, labels)
-    with torch_threads_set(1):
+    with torch_threads_set(1), torch.no_grad():
         alpha = ck.agent.gate_weights(emb.to(ck.cfg.device)).cpu().numpy().astype(np.float32)
     names = list(labels) if labels is not None else [f"text {i}" for i in range(len(texts))]
     return GateTable(names, clean, alpha, notes)
@@ -247,7 +257,10 @@ def counterfactual(checkpoint: str | Path | ckpt_io.Checkpoint, task: str, instr
     """Run `task` ("push-v3/3", or a class name for its first `goals` instances) with its own
     instruction and with `instruction`, side by side (same goals, same seed). progress: as
     cfohlr.progress describes."""
+    import torch
+
     from cfohlr.language import embed_instructions
+    from cfohlr.rollout import run_meta_episodes
     from cfohlr.tasks import load_benchmark
 
     ck = _load(checkpoint)

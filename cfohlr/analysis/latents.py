@@ -113,7 +113,7 @@ class LatentSet:
                        header["deterministic"], f["probs"] if "probs" in f.files else None)
 
 
-def request_key(ck: ckpt_io.Checkpoint, request: dict[str, Any]) -> str:
+def request_key(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, request: dict[str, Any]) -> str:
     """Hash of the checkpoint's identity and a request. The identity is its weights (the
     sha256 meta.json holds), save time and env steps, not its folder, so a shipped view keeps
     its key in every clone; a checkpoint without checksums (older) is keyed by its folder."""
@@ -125,7 +125,7 @@ def request_key(ck: ckpt_io.Checkpoint, request: dict[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _selection(ck: ckpt_io.Checkpoint, bench: Any, tasks: Sequence[str] | None,
+def _selection(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, bench: Any, tasks: Sequence[str] | None,
                split: str | None, classes: Sequence[str] | None, goals: int | None,
                deterministic: bool, horizon: int | None, seed: int
                ) -> tuple[tuple[Any, ...], int, Path]:
@@ -145,7 +145,7 @@ def _selection(ck: ckpt_io.Checkpoint, bench: Any, tasks: Sequence[str] | None,
     return specs, H, Path(ck.path) / CACHE_DIR / f"latents-{request_key(ck, request)}.npz"
 
 
-def latents_cache_file(ck: ckpt_io.Checkpoint, *, split: str | None = None,
+def latents_cache_file(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, *, split: str | None = None,
                        goals: int | None = 5, deterministic: bool = True, seed: int = 0,
                        horizon: int | None = None) -> Path:
     """Where collect_latents caches this request (it may not exist yet): a page can show a
@@ -156,7 +156,7 @@ def latents_cache_file(ck: ckpt_io.Checkpoint, *, split: str | None = None,
                       horizon, seed)[2]
 
 
-def latents_stored(ck: ckpt_io.Checkpoint, **request: Any) -> bool:
+def latents_stored(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, **request: Any) -> bool:
     """Whether collect_latents would answer this request (latents_cache_file's arguments) from
     disk: a shipped view or the local cache."""
     file = latents_cache_file(ck, **request)
@@ -174,7 +174,7 @@ def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Progress | None 
     return dest
 
 
-def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
+def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint | ckpt_io.CheckpointInfo,
                     tasks: Sequence[str] | None = None, *, split: str | None = None,
                     classes: Sequence[str] | None = None, goals: int | None = 5,
                     deterministic: bool = True, horizon: int | None = None, seed: int = 0,
@@ -189,18 +189,18 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
     CHECKPOINT/cache/latents-<hash>.npz, keyed by the checkpoint and the request. progress: a
     tqdm bar (True), none, or a callable receiving the env steps of every step.
     """
-    from cfohlr.language import embed_instructions
-    from cfohlr.rollout import run_meta_episodes
-    from cfohlr.tasks import load_benchmark, open_sampler
+    from cfohlr.tasks import load_benchmark
 
-    ck = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint)
-          else ckpt_io.load(checkpoint, device="cpu"))
-    bench = load_benchmark(ck.cfg.env)
-    specs, H, file = _selection(ck, bench, tasks, split, classes, goals, deterministic, horizon,
-                                seed)
+    # A folder or a CheckpointInfo is loaded only when the latents are not on disk: showing a
+    # stored view needs no weights (and no torch).
+    info = (checkpoint if isinstance(checkpoint, ckpt_io.Checkpoint | ckpt_io.CheckpointInfo)
+            else ckpt_io.describe(checkpoint))
+    bench = load_benchmark(info.cfg.env)
+    specs, H, file = _selection(info, bench, tasks, split, classes, goals, deterministic,
+                                horizon, seed)
     # A shipped view first, then the local cache. An old or torn cache file is dropped and
     # recomputed; a shipped one of an older format is left as it is (collected anew into cache/).
-    for stored in ((Path(ck.path) / VIEWS_DIR / file.name, file) if cache else ()):
+    for stored in ((Path(info.path) / VIEWS_DIR / file.name, file) if cache else ()):
         if not stored.exists():
             continue
         try:
@@ -208,6 +208,12 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint,
         except (ValueError, OSError, KeyError):
             if stored == file:
                 file.unlink(missing_ok=True)
+    from cfohlr.language import embed_instructions
+    from cfohlr.rollout import run_meta_episodes
+    from cfohlr.tasks import open_sampler
+
+    ck = (info if isinstance(info, ckpt_io.Checkpoint)
+          else ckpt_io.load(info.path, device="cpu"))
     instr, _ = embed_instructions(ck.cfg, bench.instructions)
     with (step_counter(progress, len(specs) * H * ck.cfg.env.n_roll, "latents") as count,
           open_sampler(ck.cfg, len(specs), n_envs=n_envs, n_workers=n_workers, horizon=H,

@@ -11,6 +11,7 @@ import functools
 import hashlib
 import importlib.metadata
 import os
+import threading
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -179,15 +180,21 @@ def _metaworld_benchmark(kind: str, env_name: str, seed: int) -> MetaWorldSet:
     # metaworld resets every env 50 times), so a process builds each (kind, class, seed) once
     # and keeps it on disk for the next (metaworld's version in the name). A file that cannot
     # be read is built anew; one that cannot be written is only a slower next start.
-    file = _cache_file(kind, env_name, seed)
-    try:
-        return _read(file)
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-        pass
-    built = _build(kind, env_name, seed)
-    with contextlib.suppress(OSError):
-        _write(file, built)
-    return built
+    # One build at a time: metaworld draws the goals from numpy's global RNG, so two threads
+    # building at once corrupt each other ("Only generated 48 unique goals, not 50").
+    with _BUILD_LOCK:
+        file = _cache_file(kind, env_name, seed)
+        try:
+            return _read(file)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            pass
+        built = _build(kind, env_name, seed)
+        with contextlib.suppress(OSError):
+            _write(file, built)
+        return built
+
+
+_BUILD_LOCK = threading.Lock()
 
 
 def _specs(
