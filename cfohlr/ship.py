@@ -369,8 +369,12 @@ def refresh_card(folder: str | Path) -> Path:
     latents = json.loads(latent_file.read_text()) if latent_file.exists() else None
     settings = report["settings"]
     split = "both" if len(settings["splits"]) == 2 else settings["splits"][0]
-    eval_command = _reproduce_command(report["checkpoint"]["path"], split, settings["goals"],
-                                      settings["deterministic"], settings["seeds"])
+    # The folder the card lives in (where it was evaluated may be a staging copy, gone since),
+    # relative to the working folder when it lies inside it (checkpoints/NAME from the repo).
+    rel = os.path.relpath(folder)
+    where = Path(rel).as_posix() if not rel.startswith("..") else folder.as_posix()
+    eval_command = _reproduce_command(where, split, settings["goals"], settings["deterministic"],
+                                      settings["seeds"])
     ck = ckpt_io.load(folder, device="cpu")
     card = write_card(ck, report, folder, name=folder.name, machine=machine,
                       eval_command=eval_command, latents=latents)

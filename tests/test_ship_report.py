@@ -145,6 +145,22 @@ def test_card_numbers_notice_an_edited_or_missing_table(shipped: Path) -> None:
         ship.card_numbers("# a card written by hand\n")
 
 
+def test_a_refreshed_card_reproduces_from_where_it_lies(shipped: Path, tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A shipped folder copied into the repo (checkpoints/NAME) and refreshed: its card's
+    reproduce command names that folder, not the staging copy it was evaluated in."""
+    import shutil
+
+    from cfohlr.ship import refresh_card
+
+    moved = tmp_path / "checkpoints" / shipped.name
+    shutil.copytree(shipped, moved)
+    monkeypatch.chdir(tmp_path)
+    card = refresh_card(moved).read_text()
+    assert f"cfohlr evaluate checkpoints/{shipped.name} " in card
+    assert str(shipped) not in card
+
+
 def test_machine_description_names_cores_and_torch() -> None:
     import os
 
