@@ -21,6 +21,7 @@ width, K experts.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -201,9 +202,18 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     reward_fn: replaces the reward the encoder reads (and the hook's AgentStep.reward) after each
     env step (virtual rewards); the stats keep the env's. Lock-step samplers only.
     """
+    if hasattr(agent, "bind"):  # an agent that acts per batch of tasks (MillionPolicy)
+        agent = agent.bind(tuple(tasks), sampler.horizon, sampler.n_roll)
     device = _device_of(agent)
     B = sampler.n_envs
-    T = sampler.n_roll * sampler.horizon
+    # Agents that act once per `action_repeat` env steps and read each step's flags (Million,
+    # cfohlr.algo.million_actor) declare it; every other agent acts at every env step.
+    repeat = int(getattr(agent, "action_repeat", 1))
+    reads_steps = bool(getattr(agent, "reads_steps", False))
+    if sampler.horizon % repeat:
+        raise ValueError(f"horizon {sampler.horizon} is not a multiple of the agent's "
+                         f"action_repeat {repeat}")
+    T = sampler.n_roll * sampler.horizon // repeat  # agent steps
     if len(tasks) != B:
         raise ValueError(f"run_batch needs {B} tasks (one per env), got {len(tasks)}")
     if instr is not None:
@@ -215,14 +225,17 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     if on_reset is not None:
         on_reset(obs_np)
     obs = torch.from_numpy(obs_np).to(device)
-    feat, hidden = agent.prior(B)
-    feat, hidden = feat.to(device), hidden.to(device)
+    feat, hidden = agent.prior(B, obs=obs) if reads_steps else agent.prior(B)
+    feat, hidden = feat.to(device), (hidden if reads_steps else hidden.to(device))
     feats = torch.empty(T + 1, B, feat.shape[-1]) if record_feats else None
     if feats is not None:
         feats[0] = feat.cpu()
     stats = MetaEpisodeStats(B, sampler.n_roll)
     draw = _noise_source(agent, B, deterministic, noise_generator, device)
     if sampler.n_groups > 1:
+        if reads_steps or repeat > 1:
+            raise ValueError("this agent reads every step in one lock-step: a sampler without "
+                             "double buffering (env.double_buffer off)")
         if reward_fn is not None:
             raise ValueError("a reward hook needs every env in one lock-step: a sampler without "
                              "double buffering (env.double_buffer off)")
@@ -237,13 +250,14 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
                                         noise=eps)
         action = action.to(device)
         env_action = action.clamp(-1.0, 1.0)
-        res = sampler.step(env_action.cpu().numpy())
-        stats.add(res)
+        res = _send(sampler, env_action.cpu().numpy(), repeat, stats)
         next_obs = torch.from_numpy(res.next_obs).to(device)
         reward = torch.from_numpy(res.reward).to(device).unsqueeze(-1)
         if reward_fn is not None:
             reward = reward_fn(obs, env_action, next_obs, reward, hidden)
-        next_feat, hidden = agent.encoder_step(next_obs, env_action, reward, hidden)
+        next_feat, hidden = (agent.encoder_step(next_obs, env_action, reward, hidden, step=res)
+                             if reads_steps else
+                             agent.encoder_step(next_obs, env_action, reward, hidden))
         if feats is not None:
             feats[t + 1] = next_feat.cpu()
         if on_step is not None:
@@ -255,6 +269,25 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     assert res is not None  # T >= 1 (the sampler checks horizon and n_roll)
     return BatchResult(tuple(tasks), stats, torch.from_numpy(res.next_obs).to(device), feat,
                        hidden, feats, instr)
+
+
+def _send(sampler: Sampler, action: np.ndarray, repeat: int, stats: MetaEpisodeStats
+          ) -> StepResult:
+    """One agent step: the action sent `repeat` times (an agent's action_repeat), every env step
+    counted in stats. The result is the last env step's, with the rewards summed and the
+    successes or-ed over the repeats (a rollout ends only on the last: the horizon is a
+    multiple of repeat)."""
+    res = sampler.step(action)
+    stats.add(res)
+    if repeat == 1:
+        return res
+    reward, success = res.reward.copy(), res.success.copy()
+    for _ in range(repeat - 1):
+        res = sampler.step(action)
+        stats.add(res)
+        reward += res.reward
+        np.maximum(success, res.success, out=success)
+    return dataclasses.replace(res, reward=reward, success=success)
 
 
 def _noise_source(agent: Any, batch: int, deterministic: bool, generator: torch.Generator | None,
@@ -386,7 +419,8 @@ def run_meta_episodes(agent: Any, tasks: Sequence[TaskSpec], sampler: Sampler,
         raise TaskSelectionError("no tasks to run")
     n, B = len(tasks), sampler.n_envs
     instr_rows = _instruction_rows(tasks, instr)
-    T = sampler.n_roll * sampler.horizon
+    repeat = int(getattr(agent, "action_repeat", 1))
+    T = sampler.n_roll * sampler.horizon // repeat  # agent steps
     success = np.zeros((n, sampler.n_roll), np.float32)
     returns = np.zeros((n, sampler.n_roll), np.float64)
     feats = None
@@ -400,7 +434,7 @@ def run_meta_episodes(agent: Any, tasks: Sequence[TaskSpec], sampler: Sampler,
 
     def hook(res: StepResult, step: AgentStep) -> None:
         if progress is not None:
-            progress(step.n_valid)  # padding envs are not the caller's work
+            progress(step.n_valid * repeat)  # env steps; padding envs are not the caller's work
         if on_step is not None:
             on_step(res, step)
 

@@ -144,6 +144,18 @@ class ActingState:
         return ActingState(*(getattr(self, f.name)[:, index] if f.name != "length"
                              else self.length[index] for f in fields(self)))
 
+    def put(self, index: Tensor, part: ActingState) -> ActingState:
+        """This state with the envs `index` (a row index over B) replaced by `part`'s rows."""
+        out = []
+        for f in fields(self):
+            whole = getattr(self, f.name).clone()
+            if f.name == "length":
+                whole[index] = part.length
+            else:
+                whole[:, index] = getattr(part, f.name)
+            out.append(whole)
+        return ActingState(*out)
+
 
 class GatedTransformer(nn.Module):
     """Input LayerNorm and projection, then L gated layers with segment memory."""
