@@ -102,7 +102,7 @@ method = c1.segmented_control("Embedding", methods, key="latents-method",
                               format_func=str.upper) or methods[0]
 session.to_url("embedding", None if method == methods[0] else method)
 max_points = min(200, latent.n_steps)
-default_points = min(20, latent.n_steps)
+default_points = min(cached.FIRST_VIEW_POINTS, latent.n_steps)  # the shipped embeddings' view
 session.from_url("latents-points", "points", int)
 session.keep_in_range("latents-points", 1, max_points)
 st.session_state.setdefault("latents-points", default_points)

@@ -136,6 +136,23 @@ def test_embeddings_are_two_dimensional():
         latents.embed_2d(x[:1], "pca")
 
 
+def test_an_embedding_kept_beside_a_view_is_read_back_not_recomputed(tmp_path, monkeypatch):
+    x, _, _ = clustered(per=8)
+    first = latents.embed_2d(x, "tsne", store=(tmp_path / "views",))
+    assert len(list((tmp_path / "views").glob("embed-*.npy"))) == 1
+
+    def recompute(*args, **kwargs):
+        raise AssertionError("recomputed")
+
+    monkeypatch.setattr(latents, "_embed", recompute)
+    again = latents.embed_2d(x, "tsne", store=(tmp_path / "other", tmp_path / "views"))
+    np.testing.assert_array_equal(first, again)
+    with pytest.raises(AssertionError, match="recomputed"):  # other points, other settings
+        latents.embed_2d(x + 1, "tsne", store=(tmp_path / "views",))
+    with pytest.raises(AssertionError, match="recomputed"):
+        latents.embed_2d(x, "tsne", seed=1, store=(tmp_path / "views",))
+
+
 # ------------------------------------------------------------------------------ gates
 
 

@@ -64,8 +64,9 @@ def test_a_shipped_view_answers_the_latent_page_in_any_folder(shipped: Path, tmp
     (another clone) answers that request from it without running an episode."""
     from cfohlr.analysis import latents
 
-    (view,) = (shipped / "views").iterdir()
-    assert view.name.startswith("latents-") and view.suffix == ".npz"
+    (view,) = (shipped / "views").glob("latents-*.npz")
+    # ... and the 2-D embeddings of the page's first figures, so they draw without t-SNE.
+    assert len(list((shipped / "views").glob("embed-*.npy"))) >= 1
     clone = tmp_path / "elsewhere" / shipped.name
     shutil.copytree(shipped, clone)
     ck = ckpt_io.load(clone)

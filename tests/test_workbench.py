@@ -184,7 +184,8 @@ def test_the_overview_imports_no_torch_or_metaworld(with_checkpoint: Path) -> No
 def test_a_stored_latent_view_shows_without_loading_the_weights(
         with_checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Issue 36: a view on disk (shipped in views/, or cached) is drawn on arrival without
-    torch: the page reads the checkpoint's config and meta, not its agent."""
+    torch (the page reads the checkpoint's config and meta, not its agent) and without t-SNE
+    (the first figures' embeddings are stored beside the view)."""
     import shutil
 
     from cfohlr.analysis.latents import store_default_view
@@ -199,11 +200,11 @@ def test_a_stored_latent_view_shows_without_loading_the_weights(
             "at.run()\n"
             "assert not at.exception, at.exception[0].message\n"
             "assert any(m.label == 'Points' for m in at.metric), 'no view drawn'\n"
-            "print(json.dumps('torch' in sys.modules))")
+            "print(json.dumps([m for m in ('torch', 'openTSNE') if m in sys.modules]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, env=os.environ.copy(), cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert json.loads(out.stdout.strip().splitlines()[-1]) is False
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []  # nor t-SNE: its embeddings too
 
 
 def test_progress_text_estimates_the_time_left() -> None:

@@ -100,6 +100,10 @@ def _with_rollouts(fig: go.Figure, horizon: int) -> go.Figure:
     return fig
 
 
+FIRST_VIEW_POINTS = latents.FIRST_VIEW_POINTS
+"""The latent page's default points per meta-episode: the view whose embeddings ship."""
+
+
 @st.cache_data(max_entries=16, show_spinner="Embedding the latents ...")
 def holistic_figure(latent: latents.LatentSet, method: str, stride: int) -> go.Figure:
     """All categories, coloured by category, with centroids (t-SNE or PCA)."""

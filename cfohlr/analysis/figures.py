@@ -185,7 +185,7 @@ def latent_holistic_figure(latents: LatentSet, method: str = "tsne", steps: str 
     """Holistic view: every category's latents, coloured by category, with centroids; the title
     carries the silhouette by category (computed on z, not on the 2-D embedding)."""
     x, ep, t = latents.points(steps, stride)
-    xy = embed_2d(x, method, seed)
+    xy = embed_2d(x, method, seed, store=latents.embedding_store)
     scores = latent_scores(latents, steps, stride)
     cats = np.array(latents.categories)[ep]
     hover = [f"{latents.task_ids[e]} t={s}" for e, s in zip(ep, t)]
@@ -203,7 +203,7 @@ def latent_local_figure(latents: LatentSet, category: str, method: str = "tsne",
     x, ep, t = latents.points(steps, stride)
     keep = np.array(latents.categories)[ep] == category
     x, ep, t = x[keep], ep[keep], t[keep]
-    xy = embed_2d(x, method, seed)
+    xy = embed_2d(x, method, seed, store=latents.embedding_store)
     inst = latents.instances[ep]
     score = latent_scores(latents, steps, stride).instance.get(category, math.nan)
     hover = [f"{latents.task_ids[e]} t={s}" for e, s in zip(ep, t)]

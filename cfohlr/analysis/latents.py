@@ -10,10 +10,12 @@ category, and, within each category, of its points labelled by instance.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +60,13 @@ class LatentSet:
     """(N, n_roll, K) float32 mixture weights q(y | h) at the end of each rollout, for
     checkpoints with a mixture latent (K > 1); None otherwise, and in views collected before
     they were kept."""
+    source: Path | None = field(default=None, compare=False)
+    """The file it was read from (load), where its 2-D embeddings are kept beside it."""
+
+    @property
+    def embedding_store(self) -> tuple[Path, ...]:
+        """Where embed_2d keeps this set's embeddings: the folder of the file it was read from."""
+        return () if self.source is None else (self.source.parent,)
 
     @property
     def n_steps(self) -> int:
@@ -110,7 +119,8 @@ class LatentSet:
                                  f"expected {CACHE_VERSION}")
             return cls(f["z"], header["task_ids"], header["categories"], f["instances"],
                        f["success"], header["horizon"], header["n_roll"], header["split"],
-                       header["deterministic"], f["probs"] if "probs" in f.files else None)
+                       header["deterministic"], f["probs"] if "probs" in f.files else None,
+                       source=Path(path))
 
 
 def request_key(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, request: dict[str, Any]) -> str:
@@ -163,6 +173,10 @@ def latents_stored(ck: ckpt_io.Checkpoint | ckpt_io.CheckpointInfo, **request: A
     return (Path(ck.path) / VIEWS_DIR / file.name).exists() or file.exists()
 
 
+FIRST_VIEW_POINTS = 20
+"""Points per meta-episode of the latent page's first view (its slider's default)."""
+
+
 def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Progress | None = False,
                        cache: bool = True) -> Path:
     """Collect DEFAULT_VIEW's latents (from disk when stored and `cache`) and write them to
@@ -171,7 +185,19 @@ def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Progress | None 
     latent = collect_latents(ck, progress=progress, cache=cache, **DEFAULT_VIEW)
     dest.parent.mkdir(exist_ok=True)
     latent.save(dest)
+    store_first_embeddings(LatentSet.load(dest))
     return dest
+
+
+def store_first_embeddings(view: LatentSet) -> None:
+    """Keep beside a stored view the 2-D embeddings of the latent page's first figures (t-SNE,
+    FIRST_VIEW_POINTS a meta-episode, all classes and the first class alone), so that it draws
+    without running t-SNE."""
+    x, ep, _ = view.points("all", max(1, view.n_steps // FIRST_VIEW_POINTS))
+    embed_2d(x, "tsne", store=view.embedding_store)
+    first = np.array(view.categories)[ep] == view.categories[0]
+    if first.sum() >= 2:
+        embed_2d(x[first], "tsne", store=view.embedding_store)
 
 
 def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint | ckpt_io.CheckpointInfo,
@@ -241,9 +267,18 @@ def collect_latents(checkpoint: str | Path | ckpt_io.Checkpoint | ckpt_io.Checkp
 # 2-D embeddings
 
 
+EMBED_VERSION = 1
+"""Bump when embed_2d's settings change: stored embeddings of another version are not read."""
+
+
 def embed_2d(x: np.ndarray, method: str = "tsne", seed: int = 0, perplexity: float = 30.0,
-             n_jobs: int | None = None) -> np.ndarray:
+             n_jobs: int | None = None, store: Sequence[Path] = ()) -> np.ndarray:
     """(P, L) points -> (P, 2) float32. method "tsne" (openTSNE) or "pca" (scikit-learn).
+
+    store: folders holding embeddings computed before, each a file named by a hash of the
+    points and the settings (embed-<hash>.npy), looked up in order; a new one is written to the
+    first (a latent view's folder: the shipped views/ carry their first page's embeddings, so
+    it draws on arrival without t-SNE).
 
     t-SNE settings (docs/benchmarks.md, "Analysis"): Barnes-Hut gradients with theta 0.8 and
     125 + 375 iterations (early exaggeration + main; openTSNE's defaults are 250 + 500): about
@@ -251,11 +286,34 @@ def embed_2d(x: np.ndarray, method: str = "tsne", seed: int = 0, perplexity: flo
     FFT gradients and scikit-learn were slower on 2 cores; n_jobs defaults to 1 below 2,000
     points, where worker threads cost more than they save.
     """
-    x = np.asarray(x, dtype=np.float32)
+    x = np.ascontiguousarray(x, dtype=np.float32)
     if x.ndim != 2 or x.shape[0] < 2:
         raise ValueError(f"need (P >= 2, L) points, got shape {x.shape}")
     if not np.all(np.isfinite(x)):
         raise ValueError("latents contain NaN or inf")
+    settings = json.dumps([EMBED_VERSION, method, seed, perplexity, list(x.shape)])
+    name = f"embed-{hashlib.sha256(x.tobytes() + settings.encode()).hexdigest()[:20]}.npy"
+    for folder in store:
+        try:
+            xy = np.load(Path(folder) / name, allow_pickle=False)
+            if xy.shape == (x.shape[0], 2):
+                return xy.astype(np.float32)
+        except (OSError, ValueError):
+            continue
+    xy = _embed(x, method, seed, perplexity, n_jobs)
+    if store:
+        with contextlib.suppress(OSError):
+            folder = Path(store[0])
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = folder / f".{name}.{os.getpid()}.tmp"
+            with open(tmp, "wb") as f:
+                np.save(f, xy)
+            os.replace(tmp, folder / name)
+    return xy
+
+
+def _embed(x: np.ndarray, method: str, seed: int, perplexity: float, n_jobs: int | None
+           ) -> np.ndarray:
     if method == "pca":
         from sklearn.decomposition import PCA
 
@@ -263,8 +321,6 @@ def embed_2d(x: np.ndarray, method: str = "tsne", seed: int = 0, perplexity: flo
             return np.concatenate([x, np.zeros_like(x)], axis=1)
         return PCA(n_components=2, random_state=seed).fit_transform(x).astype(np.float32)
     if method == "tsne":
-        import os
-
         from openTSNE import TSNE
 
         if n_jobs is None:
