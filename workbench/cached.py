@@ -10,7 +10,6 @@ workbench.recordings), and take a progress callback.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,36 +69,6 @@ def stride_for(latent: latents.LatentSet, points_per_episode: int) -> int:
     return max(1, latent.n_steps // max(1, points_per_episode))
 
 
-_T_IN_HOVER = re.compile(r"t=(\d+)")
-
-
-def _with_rollouts(fig: go.Figure, horizon: int) -> go.Figure:
-    # The core's hover says "task t=STEP"; the page also promises the rollout and its step.
-    # Each point also gets customdata [task_id, t]: a click on it opens the Replay page there
-    # (links.from_point), and the selection event carries customdata.
-    for trace in fig.data:
-        if trace.text is None:
-            continue
-        texts, data = [], []
-        for text in trace.text:
-            m = _T_IN_HOVER.search(str(text))
-            if m is None or "rollout" in str(text):
-                texts.append(text)
-                data.append(None)
-                continue
-            t = int(m.group(1))
-            k = (t - 1) // horizon + 1 if t > 0 else 1
-            step = t - (k - 1) * horizon
-            task_id = str(text).split(" ")[0]
-            task, _, inst = task_id.rpartition("/")
-            texts.append(f"{task} instance {inst}<br>t={t}: rollout {k}, step {step}")
-            data.append([task_id, t])
-        trace.text = texts
-        if any(d is not None for d in data):
-            trace.customdata = data
-    return fig
-
-
 FIRST_VIEW_POINTS = latents.FIRST_VIEW_POINTS
 """The latent page's default points per meta-episode: the view whose embeddings ship."""
 
@@ -107,8 +76,7 @@ FIRST_VIEW_POINTS = latents.FIRST_VIEW_POINTS
 @st.cache_data(max_entries=16, show_spinner="Embedding the latents ...")
 def holistic_figure(latent: latents.LatentSet, method: str, stride: int) -> go.Figure:
     """All categories, coloured by category, with centroids (t-SNE or PCA)."""
-    return _with_rollouts(figures.latent_holistic_figure(latent, method, "all", stride),
-                          latent.horizon)
+    return figures.latent_holistic_figure(latent, method, "all", stride)
 
 
 @st.cache_data(max_entries=16, show_spinner=False)
@@ -121,8 +89,7 @@ def mixture_figure(latent: latents.LatentSet, rollout: int) -> go.Figure:
 def local_figure(latent: latents.LatentSet, category: str, method: str, stride: int
                  ) -> go.Figure:
     """One category, coloured by instance."""
-    return _with_rollouts(figures.latent_local_figure(latent, category, method, "all", stride),
-                          latent.horizon)
+    return figures.latent_local_figure(latent, category, method, "all", stride)
 
 
 @st.cache_data(max_entries=16, show_spinner=False)

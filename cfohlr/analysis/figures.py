@@ -156,8 +156,10 @@ def eval_figure(report: Mapping[str, Any], split: str = "test") -> go.Figure:
 
 def latent_scatter_figure(xy: np.ndarray, labels: Sequence[Any], title: str,
                           centroids: bool = True, hover: Sequence[str] | None = None,
-                          legend_title: str = "") -> go.Figure:
-    """2-D points coloured by label, with each label's centroid as a larger marker."""
+                          legend_title: str = "", customdata: Sequence[Any] | None = None
+                          ) -> go.Figure:
+    """2-D points coloured by label, with each label's centroid as a larger marker; customdata
+    (one row per point) travels with a point's selection event."""
     xy = np.asarray(xy)
     labels = np.asarray([str(v) for v in labels])
     names = list(dict.fromkeys(labels.tolist()))
@@ -168,7 +170,8 @@ def latent_scatter_figure(xy: np.ndarray, labels: Sequence[Any], title: str,
         fig.add_trace(go.Scattergl(
             x=xy[m, 0], y=xy[m, 1], mode="markers", name=name, legendgroup=name,
             marker={"size": 4, "color": colours[i], "opacity": 0.6},
-            text=None if hover is None else np.asarray(hover)[m], hoverinfo="text+name"))
+            text=None if hover is None else np.asarray(hover)[m], hoverinfo="text+name",
+            customdata=None if customdata is None else [customdata[j] for j in np.flatnonzero(m)]))
         if centroids:
             c = xy[m].mean(0)
             fig.add_trace(go.Scatter(
@@ -188,11 +191,26 @@ def latent_holistic_figure(latents: LatentSet, method: str = "tsne", steps: str 
     xy = embed_2d(x, method, seed, store=latents.embedding_store)
     scores = latent_scores(latents, steps, stride)
     cats = np.array(latents.categories)[ep]
-    hover = [f"{latents.task_ids[e]} t={s}" for e, s in zip(ep, t)]
+    hover, data = _point_labels(latents, ep, t)
     return latent_scatter_figure(
         xy, cats, f"Task latents by category ({method.upper()}; silhouette "
                   f"{_fmt(scores.category)}, within-category by instance "
-                  f"{_fmt(scores.instance_mean)})", hover=hover, legend_title="category")
+                  f"{_fmt(scores.instance_mean)})", hover=hover, legend_title="category",
+        customdata=data)
+
+
+def _point_labels(latents: LatentSet, ep: np.ndarray, t: np.ndarray
+                  ) -> tuple[list[str], list[list[Any]]]:
+    """Each point's hover text (its task, instance, t and where t falls: rollout and step) and
+    customdata [task_id, t] (the workbench opens the Replay page there on a click)."""
+    hover, data = [], []
+    H = latents.horizon
+    for e, s in zip(ep.tolist(), t.tolist()):
+        k = (s - 1) // H + 1 if s > 0 else 1
+        task, _, inst = latents.task_ids[e].rpartition("/")
+        hover.append(f"{task} instance {inst}<br>t={s}: rollout {k}, step {s - (k - 1) * H}")
+        data.append([latents.task_ids[e], int(s)])
+    return hover, data
 
 
 def latent_local_figure(latents: LatentSet, category: str, method: str = "tsne",
@@ -206,11 +224,11 @@ def latent_local_figure(latents: LatentSet, category: str, method: str = "tsne",
     xy = embed_2d(x, method, seed, store=latents.embedding_store)
     inst = latents.instances[ep]
     score = latent_scores(latents, steps, stride).instance.get(category, math.nan)
-    hover = [f"{latents.task_ids[e]} t={s}" for e, s in zip(ep, t)]
+    hover, data = _point_labels(latents, ep, t)
     return latent_scatter_figure(xy, [f"goal {i}" for i in inst],
                                  f"{category}: latents by instance ({method.upper()}; "
                                  f"silhouette {_fmt(score)})", hover=hover,
-                                 legend_title="instance")
+                                 legend_title="instance", customdata=data)
 
 
 def _fmt(v: float) -> str:
