@@ -18,6 +18,13 @@ VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", 
 VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm")
 VIRTUAL_VARIANTS: tuple[str, ...] = ("sdvt", "ldm")
 """The variants that also train the policy on rewards the VAE's decoder gives (cfohlr.algo.virtual)."""
+LAUNCH_FIELDS: tuple[str, ...] = ("device", "train.checkpoint_every", "train.torch_threads",
+                                  "train.update_threads", "env.n_workers", "env.backend",
+                                  "env.ray_actors")
+"""Config fields ("section.name") that say how a run is launched (where it runs, the processes
+and threads that step and update, how often it saves), not what it learns from: free on
+--resume, never a setting in the report. The one list of them (issue 33); env.double_buffer
+and train.overlap_vae are not among them, since they change the numbers."""
 
 
 @dataclass(frozen=True)

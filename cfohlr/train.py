@@ -40,7 +40,7 @@ from cfohlr.algo.gae import compute_gae
 from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
-from cfohlr.config import Config, ConfigError, to_dict, validate
+from cfohlr.config import LAUNCH_FIELDS, Config, ConfigError, to_dict, validate
 from cfohlr.experimental import LEVERS, encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
@@ -651,8 +651,9 @@ class Trainer:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
         if to_dict(ck.cfg) != to_dict(self.cfg):
             changed = _config_diff(ck.cfg, self.cfg)
-            # Who steps the envs, and in which order, changes no part of the method.
-            free = ("train.", "device", "env.backend", "env.ray_actors", "env.double_buffer",
+            # How the run is launched (LAUNCH_FIELDS) and the order the envs step in change no
+            # part of the method; train.* holds the schedules, which may be extended.
+            free = ("train.", *LAUNCH_FIELDS, "env.double_buffer",
                     *(f"experimental.{m.NAME}" for m in LEVERS
                       if getattr(m, "CHANGEABLE_ON_RESUME", False)))
             if any(not k.startswith(free) for k in changed):

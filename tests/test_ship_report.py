@@ -331,6 +331,17 @@ def test_report_keeps_an_oracle_apart_and_says_what_it_measures(shipped: Path, t
     assert "| varibad | 1 | test | 45.0 | 90.0 | 90.0 |" in shown
 
 
+def test_every_launch_field_is_a_config_field() -> None:
+    """The one list of launch fields (config.LAUNCH_FIELDS) names fields that exist, so the
+    report and --resume cannot silently treat a renamed one as a setting."""
+    from cfohlr.config import LAUNCH_FIELDS, Config, to_dict
+
+    fields = to_dict(Config())
+    for name in LAUNCH_FIELDS:
+        section, _, key = name.partition(".")
+        assert (key in fields[section]) if key else (section in fields), name
+
+
 def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tmp_path: Path) -> None:
     base = tmp_path / "checkpoints"
     fake_copy(shipped, base / "v0", "varibad", 0, 0.2)

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from cfohlr import experimental, stats
+from cfohlr.config import LAUNCH_FIELDS
 from cfohlr.experimental import oracle
 from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
@@ -29,10 +30,10 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
     return a.low <= b.high and b.low <= a.high
 
 
-# Config fields that say how a run was launched, not what it learned from.
-_NOT_A_SETTING = {"variant", "seed", "device", "train.checkpoint_every", "train.torch_threads",
-                  "train.update_threads", "env.n_workers", "env.backend", "env.ray_actors",
-                  "env.double_buffer"}
+# What a group is (its variant and seed) and how a run was launched, not what it learned from.
+# env.double_buffer stays out too: it orders the envs' stepping (per-row results equal to
+# ~1e-7), and the shipped runs differ in it by machine, not by method.
+_NOT_A_SETTING = {"variant", "seed", *LAUNCH_FIELDS, "env.double_buffer"}
 
 
 def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
