@@ -49,9 +49,10 @@ def latent_episodes(folder: Path, request: LatentRequest) -> int:
 def latent_set(folder: Path, request: LatentRequest, progress: Progress | None = None
                ) -> latents.LatentSet:
     """collect_latents (cached on disk beside the checkpoint), with a progress callback. A view
-    on disk is read without loading the weights (a shipped one shows on arrival)."""
-    ck = session.describe(folder) if latents_cached(folder, request) else session.load(folder)
-    return latents.collect_latents(ck, split=request.split, goals=request.goals,
+    on disk is read without loading the weights (a shipped one shows on arrival); the core
+    loads them only when it has to collect."""
+    return latents.collect_latents(session.describe(folder), split=request.split,
+                                   goals=request.goals,
                                    deterministic=request.deterministic, seed=request.seed,
                                    progress=progress)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import threading
 import time
 import uuid
 import weakref
@@ -32,8 +31,6 @@ CHECKPOINT_PARAM = "checkpoint"
 """The URL's query parameter naming the checkpoint (?checkpoint=checkpoints/ml10-cfohlr-s0)."""
 
 
-_BENCHMARK_LOCK = threading.Lock()
-
 
 # The first load of a benchmark builds its tasks in Meta-World (tens of seconds for ML10 on a
 # slow machine): the spinner says so, rather than leaving the page still.
@@ -43,11 +40,9 @@ def _load(path: str, stamp: float) -> ckpt_io.Checkpoint:
     from cfohlr.tasks import load_benchmark
 
     ck = ckpt_io.load(path, device="cpu")
-    # Meta-World draws a benchmark's goals from numpy's global RNG: two sessions building one at
-    # the same time corrupt each other ("Only generated 48 unique goals, not 50"). Build it here,
-    # one thread at a time; the core caches it for every later call.
-    with _BENCHMARK_LOCK:
-        load_benchmark(ck.cfg.env)
+    # Under this spinner rather than in a later call (the core builds one at a time and keeps
+    # it, in memory and on disk).
+    load_benchmark(ck.cfg.env)
     return ck
 
 

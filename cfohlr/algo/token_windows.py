@@ -131,13 +131,9 @@ def window_returns(reward: Tensor, done: Tensor, bootstrap: Tensor, gamma: float
     (rlpyt discount_return over a window, bootstrapped with the value at its last token):
     R_t = r_t + gamma (1 - done_t) R_{t+1} for t < W - 1, R_{W-1} = bootstrap unless done.
     reward, done (N, W); bootstrap (N,) the value at the last token -> (N, W)."""
-    N, W = reward.shape
+    W = reward.shape[1]
     ret = torch.empty_like(reward)
-    nxt = bootstrap
-    for t in range(W - 1, -1, -1):
-        if t == W - 1:
-            ret[:, t] = torch.where(done[:, t], reward[:, t], bootstrap)
-        else:
-            ret[:, t] = reward[:, t] + gamma * (~done[:, t]).to(reward) * nxt
-        nxt = ret[:, t]
+    ret[:, -1] = torch.where(done[:, -1], reward[:, -1], bootstrap)
+    for t in range(W - 2, -1, -1):
+        ret[:, t] = reward[:, t] + gamma * (~done[:, t]).to(reward) * ret[:, t + 1]
     return ret

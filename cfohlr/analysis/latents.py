@@ -11,6 +11,7 @@ category, and, within each category, of its points labelled by instance.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import os
@@ -185,7 +186,7 @@ def store_default_view(ck: ckpt_io.Checkpoint, progress: bool | Progress | None 
     latent = collect_latents(ck, progress=progress, cache=cache, **DEFAULT_VIEW)
     dest.parent.mkdir(exist_ok=True)
     latent.save(dest)
-    store_first_embeddings(LatentSet.load(dest))
+    store_first_embeddings(dataclasses.replace(latent, source=dest))
     return dest
 
 
