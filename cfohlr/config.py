@@ -11,11 +11,12 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_type_hints
 
-from cfohlr.experimental import ExperimentalConfig
+from cfohlr.experimental import ExperimentalConfig, oracle
 
 BenchmarkName = Literal["smoke", "ml1", "ml10", "ml45"]
-VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm"]
-VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm")
+VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm", "million"]
+VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm",
+                             "million")
 VIRTUAL_VARIANTS: tuple[str, ...] = ("sdvt", "ldm")
 """The variants that also train the policy on rewards the VAE's decoder gives (cfohlr.algo.virtual)."""
 LAUNCH_FIELDS: tuple[str, ...] = ("device", "train.checkpoint_every", "train.torch_threads",
@@ -288,6 +289,21 @@ class VirtualConfig:
 
 
 @dataclass(frozen=True)
+class MillionConfig:
+    """Million's setting (the million variant only; cfohlr.million_train). Its transformer and
+    V-MPO constants are the reference's (cfohlr.models.gated_transformer, cfohlr.algo.vmpo)."""
+
+    goal_in_instruction: bool = True
+    """Million's setting: the word `goal_pos` of its instructions reads the task's hidden goal,
+    so nothing is left to infer (runs labelled "goal given", never ranked with goal-hidden
+    ones). Off (`--million.no-goal-in-instruction`): `goal_pos` is left out, the run is
+    goal-hidden and comparable to cfohlr, and no longer exactly Million (docs/method.md)."""
+    action_repeat: int = 2
+    """Env steps per agent step, the action sent again each time; rewards summed, success if
+    any step succeeds; the budget counts env steps (Million: 2)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """How long to train and how to save."""
 
@@ -315,7 +331,8 @@ class Config:
     """cfohlr (all parts), no_c2f (MLP policy on [s, z]), no_hlc (no contrastive losses), varibad
     (Gaussian latent, no contrastive losses, MLP policy), gmvae (mixture latent, no contrastive
     losses, MLP policy), sdvt (gmvae + SDVT's occupancy loss, dispersion layer and virtual
-    training), ldm (varibad + LDM's latent dynamics mixture)."""
+    training), ldm (varibad + LDM's latent dynamics mixture), million (Million's gated
+    transformer over GloVe instruction words and observations, trained by V-MPO; no VAE)."""
     seed: int = 0
     """Seed of torch, numpy and the task sampling."""
     device: str = "cpu"
@@ -327,6 +344,8 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     virtual: VirtualConfig = field(default_factory=VirtualConfig)
     """Virtual rewards of the sdvt and ldm variants (any other variant refuses a change here)."""
+    million: MillionConfig = field(default_factory=MillionConfig)
+    """Million's setting (the million variant only; any other variant refuses a change here)."""
     experimental: ExperimentalConfig = field(default_factory=ExperimentalConfig)
     """Research levers, all off by default; none is the paper's method (cfohlr/experimental/)."""
 
@@ -344,7 +363,15 @@ class Config:
     @property
     def use_mixture(self) -> bool:
         """Gaussian-mixture latent (else the single-Gaussian VariBAD latent)."""
-        return self.variant not in ("varibad", "ldm")
+        return self.variant not in ("varibad", "ldm", "million")
+
+    @property
+    def goal_given(self) -> bool:
+        """The agent is given the hidden goal: the experimental oracle, or million with the goal
+        in its instruction (Million's setting). Such runs are labelled and never ranked with
+        goal-hidden ones."""
+        return (oracle.goal_observable(self.experimental.oracle)
+                or (self.variant == "million" and self.million.goal_in_instruction))
 
     @property
     def virtual_kind(self) -> str | None:
@@ -550,6 +577,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "virtual.ratio": (0, 1, False),
     "virtual.ratio_per_1e8": (0, None, False),
     "virtual.beta": (0, None, True),
+    "million.action_repeat": (1, None, False),
     "experimental.task_decoder.coef": (0, None, False),
     "experimental.encoder_freeze.at_env_steps": (0, None, False),
 }
@@ -682,7 +710,7 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
         if (lo, hi) != (0.0, 0.0) and not 0 < lo < hi:
             report("model.action_std_min", lo,
                    f"with action_std_max = {hi:g} needs 0 < min < max (both 0: unbounded)")
-        problems += _virtual_problems(cfg)
+        problems += _virtual_problems(cfg) + _million_problems(cfg)
         if not cfg.model.decoder_hidden:
             report("model.decoder_hidden", cfg.model.decoder_hidden, "needs at least one layer")
         if (classes is not None and cfg.env.benchmark in ("ml1", "smoke")
@@ -720,6 +748,29 @@ def _virtual_problems(cfg: Config) -> list[str]:
     if cfg.env.double_buffer:
         return [f"env.double_buffer = True: variant {cfg.variant}'s virtual rewards are computed "
                 "with every env in one lock-step (--env.no-double-buffer)"]
+    return []
+
+
+def _million_problems(cfg: Config) -> list[str]:
+    """The million.* section set on another variant, or million on a setting it cannot run."""
+    if cfg.variant != "million":
+        changed = [k for k, v in dataclasses.asdict(cfg.million).items()
+                   if v != getattr(MillionConfig(), k)]
+        return [f"million.{changed[0]} is set for variant {cfg.variant}: only million reads it "
+                "(--variant million, or drop --million.*)"] if changed else []
+    repeat = cfg.million.action_repeat
+    if cfg.env.horizon % repeat:
+        return [f"env.horizon = {cfg.env.horizon}: million's rollouts end on an agent step, so "
+                f"the horizon must be a multiple of million.action_repeat = {repeat} "
+                "(--env.horizon or --million.action-repeat)"]
+    if cfg.env.backend == "ray":
+        return ["env.backend = 'ray': million's transformer acts on every env in this process "
+                "(--env.backend local)"]
+    if cfg.env.double_buffer:
+        return ["env.double_buffer = True: million reads every env's step in one lock-step "
+                "(--env.no-double-buffer)"]
+    if cfg.train.overlap_vae:
+        return ["train.overlap_vae = True: million has no VAE (--train.no-overlap-vae)"]
     return []
 
 

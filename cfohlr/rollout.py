@@ -207,7 +207,7 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     device = _device_of(agent)
     B = sampler.n_envs
     # Agents that act once per `action_repeat` env steps and read each step's flags (Million,
-    # cfohlr.algo.million_actor) declare it; every other agent acts at every env step.
+    # cfohlr.models.million_policy) declare it; every other agent acts at every env step.
     repeat = int(getattr(agent, "action_repeat", 1))
     reads_steps = bool(getattr(agent, "reads_steps", False))
     if sampler.horizon % repeat:

@@ -161,7 +161,16 @@ def benchmark_label(config: dict[str, Any], meta: dict[str, Any]) -> str:
     bench = str(meta.get("benchmark", env.get("benchmark", "?")))
     if env.get("benchmark") in ("ml1", "smoke"):
         bench += f" ({env.get('ml1_class')})"
-    return ", ".join([bench, *experimental.labels(config.get("experimental"))])
+    given = ["goal given (in Million's instruction)"] if million_goal_given(config, meta) else []
+    return ", ".join([bench, *given, *experimental.labels(config.get("experimental"))])
+
+
+def million_goal_given(config: dict[str, Any], meta: dict[str, Any]) -> bool:
+    """A million run with the goal in its instruction (Million's own setting: `goal_pos` reads
+    the hidden goal), from config.json and meta.json: labelled, never ranked with goal-hidden
+    runs."""
+    variant = meta.get("variant", config.get("variant"))
+    return variant == "million" and bool(config.get("million", {}).get("goal_in_instruction", True))
 
 
 def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
@@ -172,6 +181,14 @@ def _benchmark_label(ck: ckpt_io.Checkpoint) -> str:
 
 def objective_text(cfg: Any) -> str:
     """What the task encoder was trained on, in words, from a Config (the card's row)."""
+    if cfg.variant == "million":
+        goal = ("with the hidden goal as its word `goal_pos` (Million's setting, goal given)"
+                if cfg.million.goal_in_instruction else
+                "without `goal_pos` (goal hidden; no longer exactly Million)")
+        return ("no VAE: Million's gated transformer reads the instruction's GloVe words "
+                f"{goal}, then one token per agent step (observation, time, success so far; "
+                f"action repeat {cfg.million.action_repeat}), trained by V-MPO with per-task "
+                "PopArt on 64-token windows")
     v = cfg.vae
     if not cfg.use_mixture:
         kl = ("to the previous posterior" if v.kl_to == "previous" else "to N(0, I)")
@@ -292,7 +309,7 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         f"{cfg.env.n_roll} rollouts per meta-episode, {cfg.env.n_envs} envs |",
         f"| seed | {meta.get('seed')} |",
         f"| env steps trained | {env_steps:,} ({meta.get('iteration')} iterations){schedule} |",
-        f"| VAE objective | {objective_text(cfg)} |",
+        f"| {'learner' if cfg.variant == 'million' else 'VAE objective'} | {objective_text(cfg)} |",
         *([f"| expert gate | {gate_text(cfg)} |"] if cfg.use_c2f else []),
         *([f"| virtual rewards | {virtual_text(cfg, folder)} |"] if cfg.virtual_kind else []),
         *[f"| {field} | {text} |" for field, text in experimental.card_rows(cfg.experimental)],

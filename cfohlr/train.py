@@ -174,6 +174,9 @@ class Trainer:
         Raises ConfigError (a bad value), RunFolderError (an `out` this run cannot use) or
         run_lock.RunLockedError (another trainer holds `out`) before it builds anything."""
         self.cfg = cfg = validate(cfg, None if benchmark is not None else ALL_CLASSES)
+        if cfg.variant == "million" and type(self) is Trainer:
+            raise ConfigError("variant million learns by V-MPO, not PPO: train it with "
+                              "cfohlr.million_train.MillionTrainer (`cfohlr train` picks it)")
         self.out = Path(out)
         self.quiet = quiet
         self.device = torch.device(cfg.device)
@@ -209,6 +212,29 @@ class Trainer:
             torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
+        self._build(benchmark, sampler)
+        self.state = TrainState()
+        # The commit of the code this process runs, read once: HEAD may move while a run goes
+        # on (the modules are those loaded at the start).
+        self.git_commit = ckpt_io.git_commit()
+        self.saved_iteration: int | None = None
+        self.stop_requested = False
+        self.stop_signal: int | None = None
+        self.tb = None
+        try:
+            if resume:
+                self._restore()
+            else:
+                (self.out / "progress.csv").unlink(missing_ok=True)
+        except BaseException:
+            self.sampler.close()
+            raise
+        self.acting = copy.deepcopy(self.agent) if self.overlap else self.agent
+
+    def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
+        """Benchmark, sampler, agent, normalisers, optimisers, buffers and RNG streams of a
+        fresh run (before a resume restores them)."""
+        cfg = self.cfg
         self.benchmark = benchmark or load_benchmark(cfg.env)
         self.instr, instr_dim = embed_instructions(cfg, self.benchmark.instructions)
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
@@ -262,23 +288,6 @@ class Trainer:
         self.vae_thread: ThreadPoolExecutor | None = None
         self.vae_job: Future | None = None
         self.open_row: tuple | None = None  # progress_row's arguments while its VAE update runs
-        self.state = TrainState()
-        # The commit of the code this process runs, read once: HEAD may move while a run goes
-        # on (the modules are those loaded at the start).
-        self.git_commit = ckpt_io.git_commit()
-        self.saved_iteration: int | None = None
-        self.stop_requested = False
-        self.stop_signal: int | None = None
-        self.tb = None
-        try:
-            if resume:
-                self._restore()
-            else:
-                (self.out / "progress.csv").unlink(missing_ok=True)
-        except BaseException:
-            self.sampler.close()
-            raise
-        self.acting = copy.deepcopy(self.agent) if self.overlap else self.agent
 
     # ---------------------------------------------------------------- one iteration (Algorithm 1)
     def iteration(self) -> dict[str, float] | None:
@@ -627,8 +636,25 @@ class Trainer:
                 "device": self.cfg.device, "versions": ckpt_io.versions(),
                 "git_commit": self.git_commit,
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
-        if self.virtual_rng is not None:
-            meta["virtual_rng"] = self.virtual_rng.bit_generator.state
+        path = ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta | self._learner_meta(),
+                            self.agent, self.obs_rms, self.reward_scaler, self._learner_state(),
+                            copy_in={"progress.csv": self.out / "progress.csv"},
+                            resume_tensors=self._resume_tensors())
+        self.saved_iteration = self.state.iteration
+        return path
+
+    def _learner_meta(self) -> dict[str, Any]:
+        """meta.json's entries of this trainer's own RNG streams (JSON)."""
+        if self.virtual_rng is None:
+            return {}
+        return {"virtual_rng": self.virtual_rng.bit_generator.state}
+
+    def _resume_tensors(self) -> dict[str, torch.Tensor]:
+        """Tensors a resume needs beyond the weights (the VAE buffer)."""
+        return self.vae_buffer.state_tensors()
+
+    def _learner_state(self) -> dict[str, Any]:
+        """optim.pt: the optimisers' and RNGs' states, and what else a resume goes on from."""
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
         if self.overlap:
@@ -641,11 +667,7 @@ class Trainer:
             optim["goal_readout"] = {
                 "means": torch.from_numpy(np.stack([m for m, _ in readout.pairs])),
                 "goals": torch.from_numpy(np.stack([g for _, g in readout.pairs]))}
-        path = ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta, self.agent, self.obs_rms,
-                            self.reward_scaler, optim, copy_in={"progress.csv": self.out / "progress.csv"},
-                            resume_tensors=self.vae_buffer.state_tensors())
-        self.saved_iteration = self.state.iteration
-        return path
+        return optim
 
     def _restore(self) -> None:
         ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
@@ -662,6 +684,23 @@ class Trainer:
         self.agent.load_state_dict(ck.agent.state_dict())
         self.obs_rms.load_state_dict(ck.obs_rms.state_dict())
         self.reward_scaler.load_state_dict(ck.reward_scaler.state_dict())
+        self._load_learner(ck)
+        self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
+        self.state = TrainState(iteration=int(ck.meta["iteration"]), env_steps=int(ck.meta["env_steps"]),
+                                wall_time_s=float(ck.meta["wall_time_s"]))
+        self.saved_iteration = self.state.iteration
+        # Rows logged after the last save belong to iterations that will be run again.
+        ckpt_progress = self.out / CHECKPOINT_DIR / "progress.csv"
+        if ckpt_progress.exists():
+            (self.out / "progress.csv").write_bytes(ckpt_progress.read_bytes())
+        else:
+            (self.out / "progress.csv").unlink(missing_ok=True)
+        if not self.quiet:
+            print(f"resumed {self.out} at iteration {self.state.iteration}, "
+                  f"{self.state.env_steps} env steps")
+
+    def _load_learner(self, ck: ckpt_io.Checkpoint) -> None:
+        """Restore what _learner_state, _learner_meta and _resume_tensors saved."""
         if ck.optim_state is not None:
             self.ppo_opt.load_state_dict(ck.optim_state["ppo"])
             self.vae_opt.load_state_dict(ck.optim_state["vae"])
@@ -679,21 +718,8 @@ class Trainer:
                     readout.pairs.append((m, g))
         if ck.resume_tensors:
             self.vae_buffer.load_state_tensors(ck.resume_tensors)
-        self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
         if self.virtual_rng is not None and "virtual_rng" in ck.meta:
             self.virtual_rng.bit_generator.state = ck.meta["virtual_rng"]
-        self.state = TrainState(iteration=int(ck.meta["iteration"]), env_steps=int(ck.meta["env_steps"]),
-                                wall_time_s=float(ck.meta["wall_time_s"]))
-        self.saved_iteration = self.state.iteration
-        # Rows logged after the last save belong to iterations that will be run again.
-        ckpt_progress = self.out / CHECKPOINT_DIR / "progress.csv"
-        if ckpt_progress.exists():
-            (self.out / "progress.csv").write_bytes(ckpt_progress.read_bytes())
-        else:
-            (self.out / "progress.csv").unlink(missing_ok=True)
-        if not self.quiet:
-            print(f"resumed {self.out} at iteration {self.state.iteration}, "
-                  f"{self.state.env_steps} env steps")
 
 
 def virtual_metrics(batch: Collected) -> dict[str, float]:

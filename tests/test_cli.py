@@ -111,7 +111,8 @@ def test_the_tyro_box_fallback_keeps_its_first_sentence(capsys):
     box = capsys.readouterr().err
     assert len(box.splitlines()) > 3  # the box this replaces
     assert condense_box(box) == ("invalid choice 'foo' for argument '--variant'. Expected one of "
-                                 "('cfohlr', 'no_c2f', 'no_hlc', 'varibad', 'gmvae', 'sdvt', 'ldm').")
+                                 "('cfohlr', 'no_c2f', 'no_hlc', 'varibad', 'gmvae', 'sdvt', 'ldm', "
+                                 "'million').")
 
 
 # --------------------------------------------------------------------- --quiet is quiet

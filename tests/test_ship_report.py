@@ -471,7 +471,7 @@ def test_default_checkpoint_is_the_best_shipped_one(shipped: Path, tmp_path: Pat
     config["env"]["goal_observable"] = True  # the goal shown: not a measure of task inference
     (oracle / "config.json").write_text(json.dumps(config))
     found = checkpoints.find_checkpoints(roots)
-    assert checkpoints.is_oracle(oracle) and not checkpoints.is_oracle(high)
+    assert checkpoints.is_goal_given(oracle) and not checkpoints.is_goal_given(high)
     assert checkpoints.default_checkpoint(found, roots) == high.resolve()
     rep = read_eval(high)
     rep["checkpoint"]["env_steps"] = 1  # eval.json of older weights: not trusted

@@ -303,6 +303,36 @@ def test_variants_without_a_gate_say_so(roots: dict[str, Path], monkeypatch: pyt
     assert any("no instruction gate" in i.value for i in at.info)
 
 
+def test_a_million_checkpoint_runs_on_every_page_labelled_goal_given(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 35: Million's agent (given the goal, its own setting) behind the same pages: the
+    picker's group and the sidebar say the goal was given, the gate page says there is no
+    gate, latents are collected from its transformer and the replay records it."""
+    root = tmp_path / "checkpoints"
+    make_checkpoint(root / "smoke-million-s0", variant="million")
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(root))
+    monkeypatch.setenv(checkpoints.RUNS_ENV, str(tmp_path / "runs"))
+    monkeypatch.setenv("CFOHLR_VISER_PORT", "0")
+    assert checkpoints.entry(root / "smoke-million-s0").group == "smoke (goal given)"
+    for page in PAGES:
+        at = app(page)
+        no_exception(at)
+        assert not at.error, [e.value for e in at.error]
+        sidebar = " ".join(m.value for m in [*at.sidebar.markdown, *at.sidebar.caption])
+        assert "million" in sidebar and "hidden goal" in sidebar, page
+    at = app("gates")
+    assert any("no instruction gate" in i.value for i in at.info)
+    at = app("latents")
+    at.number_input[0].set_value(1)
+    button(at, "Collect and show").click().run()
+    no_exception(at)
+    assert any(m.label == "Points" for m in at.metric)
+    at = app("replay")
+    button(at, "Record").click().run()
+    no_exception(at)
+    assert scene_of(at).n_frames == 2 * (40 // 2 + 1)  # agent steps: each action sent twice
+
+
 # ------------------------------------------------------------------------------ latents, replay
 
 

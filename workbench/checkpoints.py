@@ -3,8 +3,8 @@
 Where the picker looks: $CFOHLR_CHECKPOINT_ROOTS (folders separated by os.pathsep), else the
 shipped `checkpoints/` and the trained `runs/` of the repository. New runs go to $CFOHLR_RUNS_DIR,
 else `runs/` of the repository. The picker opens on the shipped checkpoint (under a root named
-`checkpoints`) with the best test rollout-2 success in its eval.json, else on the newest. An
-oracle checkpoint (trained and evaluated with the goal in the observation) is never the default:
+`checkpoints`) with the best test rollout-2 success in its eval.json, else on the newest. A
+checkpoint given the goal (the oracle's observation, Million's instruction) is never the default:
 its success does not measure task inference, so it is not comparable with the others; nor is a
 research-lever run under `checkpoints/experiments/` (listed as its own group).
 """
@@ -103,16 +103,15 @@ def r2_test_success(path: Path) -> float | None:
     return float(success[1])
 
 
-def is_oracle(path: Path) -> bool:
-    """True when the checkpoint's config.json shows the goal in the observation."""
+def is_goal_given(path: Path) -> bool:
+    """True when the checkpoint's agent was given the hidden goal: the oracle (the goal in the
+    observation) or Million's setting (the goal in its instruction)."""
     from cfohlr.config_migration import ConfigFileError, read_config
-    from cfohlr.experimental import oracle
 
     try:
-        settings = read_config(ckpt_io.resolve(path)).experimental.oracle
+        return read_config(ckpt_io.resolve(path)).goal_given
     except (OSError, ConfigFileError):
         return False
-    return oracle.goal_observable(settings)
 
 
 def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
@@ -124,12 +123,12 @@ def shipped_roots(roots: tuple[Path, ...] | None = None) -> tuple[Path, ...]:
 def default_checkpoint(found: list[Path], roots: tuple[Path, ...] | None = None) -> Path | None:
     """The checkpoint the picker opens on: among `found` those under a shipped root, the one with
     the highest test rollout-2 success in its eval.json (the first by name among a tie); None
-    (keep the newest-first default) when none has one. Oracle checkpoints (is_oracle) and those under
+    (keep the newest-first default) when none has one. Goal-given checkpoints (is_goal_given) and those under
     checkpoints/experiments/ are left out."""
     shipped = [r.resolve() for r in shipped_roots(roots) if r.is_dir()]
     candidates = [p for p in found if any(p.resolve().is_relative_to(r) for r in shipped)
                   and not any(p.resolve().is_relative_to(r / EXPERIMENTS) for r in shipped)
-                  and not is_oracle(p)]
+                  and not is_goal_given(p)]
     return best_by_score({p: r2_test_success(p) for p in candidates})
 
 
@@ -168,8 +167,8 @@ class Entry:
 
     path: Path
     group: str
-    """The benchmark ("ML10", "ML1 reach-v3", "smoke"), or "experiments" for
-    checkpoints/experiments/*."""
+    """The benchmark ("ML10", "ML1 reach-v3", "smoke"; "... (goal given)" for an agent given
+    the hidden goal), or "experiments" for checkpoints/experiments/*."""
     name: str
     """The full name: the folder under its root (runs keep their runs/ prefix)."""
 
@@ -187,13 +186,14 @@ def _benchmark(path: Path, stamp: float) -> str:
     except ckpt_io.CheckpointError:
         return "?"
     bench = str(meta.get("benchmark", "?"))
+    given = " (goal given)" if is_goal_given(path) else ""
     if bench.lower() == "ml1":
         try:
             env = json.loads((path / "config.json").read_text()).get("env", {})
-            return f"ML1 {env.get('ml1_class', '')}".strip()
+            return f"ML1 {env.get('ml1_class', '')}".strip() + given
         except (OSError, ValueError, AttributeError):
-            return "ML1"
-    return bench.upper() if bench.lower().startswith("ml") else bench
+            return "ML1" + given
+    return (bench.upper() if bench.lower().startswith("ml") else bench) + given
 
 
 def entry(path: Path, roots: tuple[Path, ...] | None = None) -> Entry:
@@ -285,6 +285,10 @@ def card(path: str | Path) -> Card:
     out = Card(folder, str(meta.get("variant", "?")), str(meta.get("benchmark", "?")),
                int(meta.get("env_steps", 0)), float(meta.get("wall_time_s", 0.0)),
                meta.get("seed", "?"))
+    if is_goal_given(folder):
+        out.notes.append("This agent was given the hidden goal (the oracle's observation or "
+                         "Million's instruction): its success does not measure task inference "
+                         "and is not ranked with goal-hidden checkpoints.")
     if (folder / "eval.json").exists():
         try:
             report = read_eval(folder)

@@ -46,6 +46,9 @@ class Windows:
     def __len__(self) -> int:
         return self.tokens.shape[0]
 
+    def to(self, device: torch.device | str) -> Windows:
+        return Windows(*(getattr(self, f.name).to(device) for f in fields(self)))
+
     def rows(self, index: Tensor) -> Windows:
         return Windows(*(getattr(self, f.name)[:, index] if f.name == "memory"
                          else getattr(self, f.name)[index] for f in fields(self)))

@@ -84,7 +84,12 @@ def main(argv: list[str]) -> int:
     out = known.out or f"runs/{known.preset}-{cfg.variant}-s{cfg.seed}"
     trainer = None
     try:
-        trainer = Trainer(cfg, out, resume=known.resume, quiet=known.quiet)
+        if cfg.variant == "million":
+            from cfohlr.million_train import MillionTrainer
+
+            trainer = MillionTrainer(cfg, out, resume=known.resume, quiet=known.quiet)
+        else:
+            trainer = Trainer(cfg, out, resume=known.resume, quiet=known.quiet)
         path = trainer.run()
     except (ConfigError, RunFolderError) as e:
         return fail(str(e), 2)

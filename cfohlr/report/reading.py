@@ -13,6 +13,7 @@ from cfohlr.config import LAUNCH_FIELDS
 from cfohlr.experimental import oracle
 from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
+from cfohlr.ship import million_goal_given
 
 # The paper's claimed ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR above its SDVT and
 # LDM baselines, Tables 1-2) as (better, worse) pairs.
@@ -68,6 +69,10 @@ def honest_reading(groups: Sequence[Group]) -> list[str]:
         out.append("The goal is in the observation here (an oracle): nothing has to be inferred, "
                    "so these numbers measure the learner (PPO, the policy network, the reward "
                    "scale), not task inference, and are no target for the goal-hidden runs.")
+    if any(million_goal_given(m.config, m.meta) for g in groups for m in g.members):
+        out.append("The goal is given here (Million's setting: its instruction's word `goal_pos` "
+                   "reads the hidden goal), so nothing has to be inferred; these runs are no "
+                   "target for the goal-hidden ones and are not ranked with them.")
     differ = setting_differences(groups)
     if differ:
         listed = "; ".join(f"{k} ({', '.join(f'{n}: {json.dumps(v)}' for n, v in sorted(by.items()))})"

@@ -1,4 +1,4 @@
-"""Million in the acting loop (cfohlr/algo/million_actor.py, cfohlr/rollout.py): the
+"""Million in the acting loop (cfohlr/models/million_policy.py, cfohlr/rollout.py): the
 instruction phase steps no env, a failed rollout is followed by the instruction again and a
 successful one is not, action repeat sends each action twice and counts env steps, and the
 recorded windows replay what the actor computed (baselines.md section 3, "Instruction phase")."""
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from cfohlr.algo.million_actor import MillionActor, MillionPolicy
 from cfohlr.algo.token_windows import TokenRecorder
 from cfohlr.models.gated_transformer import TransformerShape
 from cfohlr.models.million import MillionAgent
+from cfohlr.models.million_policy import MillionActor, MillionPolicy
 from cfohlr.rollout import run_batch, run_meta_episodes
 from cfohlr.tasks import OBS_DIM, Sampler, load_benchmark_by_name
 from cfohlr.tasks.million_language import instruction_tokens, word_vector
