@@ -7,7 +7,8 @@ in one run, with the CPU time each part takes (what bounds the rest on a small m
 
 sdvt and ldm (issue 34) go in --variants like the others: sdvt with every timed iteration virtual
 (--sdvt-ratio 1: the cost of SDVT's virtual iterations; its own schedule makes almost none
-virtual at these budgets), ldm with its default one mixture env of ten.
+virtual at these budgets), ldm with its default one mixture env of ten. million (issue 35): its
+acting is the collect phase, its V-MPO update the "PPO" column (it has no VAE).
 
 Rows, all on the ML10 train mix (one task of each of the 10 classes, goal hidden):
 - the sampler with random actions (10 envs, the config's workers), over --meta-episodes;
@@ -38,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from cfohlr.config import VirtualConfig, preset
+from cfohlr.million_train import MillionTrainer
 from cfohlr.tasks import Sampler, load_benchmark
 from cfohlr.train import Trainer
 
@@ -89,7 +91,8 @@ class PhaseClock:
         self.workers = 0.0
         self.trainer = trainer
         for name in ("collect", "update_vae", "update_policy"):
-            setattr(trainer, name, self._timed(name, getattr(trainer, name)))
+            if hasattr(trainer, name):  # million has no VAE
+                setattr(trainer, name, self._timed(name, getattr(trainer, name)))
 
     def _timed(self, name, fn):
         def run(*args, **kwargs):
@@ -113,7 +116,8 @@ def trainer_rate(cfg, iterations: int) -> dict[str, float]:
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(
         cfg.train, total_env_steps=10**9, checkpoint_every=10**6))
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(cfg, Path(tmp) / "run", quiet=True)
+        trainer = (MillionTrainer if cfg.variant == "million" else Trainer)(
+            cfg, Path(tmp) / "run", quiet=True)
         clock = PhaseClock(trainer)
         try:
             trainer.iteration()  # builds the envs, warms up

@@ -75,10 +75,7 @@ class MillionTrainer(Trainer):
         windows, stats = self.collect(tasks)
         t_collect = time.perf_counter() - t0
         torch.set_num_threads(cfg.train.update_threads or os.cpu_count() or 1)
-        self.agent.train()
-        metrics = vmpo.vmpo_update(self.agent.agent, windows.to(self.device), self.multipliers,
-                                   self.optimizer)
-        self.agent.eval()
+        metrics = self.update_policy(windows)
         elapsed = time.perf_counter() - t0
         env_steps = cfg.env.n_envs * cfg.env.meta_episode_len
         self.state.iteration += 1
@@ -116,6 +113,15 @@ class MillionTrainer(Trainer):
                              recorder=recorder, generator=self.generator)
         out = run_batch(actor, self.sampler, tasks, None)
         return recorder.windows(), out.stats
+
+    def update_policy(self, windows: Windows) -> dict[str, float]:
+        """V-MPO on the iteration's windows: the mean of each loss term over its steps."""
+        self.agent.train()
+        try:
+            return vmpo.vmpo_update(self.agent.agent, windows.to(self.device), self.multipliers,
+                                    self.optimizer)
+        finally:
+            self.agent.eval()
 
     # ---------------------------------------------------------------- saving
     def _learner_meta(self) -> dict[str, Any]:

@@ -120,27 +120,25 @@ class ActingState:
     """What `GatedTransformer.step` keeps per env between tokens (B rows in every field).
 
     memory, window: (L, B, W, d) each layer's normalised inputs of the previous segment and of
-    the current one so far (the training windows start from `memory`); memory_k/v, window_k/v:
-    (L, B, H, W, d_h) their keys and values under the acting weights; length: (B,) tokens of
-    the current segment written."""
+    the current one so far (the training windows start from `memory`); k, v: (L, B, H, 2W, d_h)
+    their keys and values under the acting weights, the memory's W slots then the segment's;
+    length: (B,) tokens of the current segment written. `step` updates a state in place."""
 
     memory: Tensor
     window: Tensor
-    memory_k: Tensor
-    memory_v: Tensor
-    window_k: Tensor
-    window_v: Tensor
+    k: Tensor
+    v: Tensor
     length: Tensor
 
     @staticmethod
     def cat(states: list[ActingState]) -> ActingState:
-        """The states of several groups of envs as one, in order."""
+        """The states of several groups of envs as one, in order (a copy)."""
         return ActingState(*(torch.cat([getattr(st, f.name) for st in states],
                                        dim=0 if f.name == "length" else 1)
                              for f in fields(ActingState)))
 
     def rows(self, index: Tensor) -> ActingState:
-        """The state of the envs `index` (a row index or mask over B)."""
+        """The state of the envs `index` (a row index or mask over B; a copy)."""
         return ActingState(*(getattr(self, f.name)[:, index] if f.name != "length"
                              else self.length[index] for f in fields(self)))
 
@@ -197,8 +195,8 @@ class GatedTransformer(nn.Module):
         """Acting state of B new meta-episodes: zero memory, an empty segment."""
         s = self.shape
         memory = self.empty_memory(B)
-        kv = memory.new_zeros(s.layers, B, s.heads, s.window, s.dim // s.heads)
-        return ActingState(memory, memory.clone(), kv, kv.clone(), kv.clone(), kv.clone(),
+        kv = memory.new_zeros(s.layers, B, s.heads, 2 * s.window, s.dim // s.heads)
+        return ActingState(memory, memory.clone(), kv, kv.clone(),
                            torch.zeros(B, dtype=torch.long, device=memory.device))
 
     @torch.no_grad()
@@ -206,31 +204,29 @@ class GatedTransformer(nn.Module):
         """One token per env: token (B, in_dim) -> output (B, d) and the state after it.
 
         Writes the token's normalised inputs, keys and values into each env's segment at its
-        own length (envs may be at different positions); a full segment becomes the memory."""
+        own length (envs may be at different positions); a full segment becomes the memory.
+        The state is updated in place (acting copies nothing per token) and returned."""
         s = self.shape
+        W = s.window
         B = token.shape[0]
         rows = torch.arange(B, device=token.device)
         pos = state.length
         # Keys: the memory's W slots, then the segment's W slots; distance from this token.
-        j = torch.arange(2 * s.window, device=token.device)
-        distance = (pos[:, None] + s.window - j[None, :]).unsqueeze(1)  # (B, 1, 2W)
+        j = torch.arange(2 * W, device=token.device)
+        distance = (pos[:, None] + W - j[None, :]).unsqueeze(1)  # (B, 1, 2W)
         x = self.embed(self.norm_in(token)).unsqueeze(1)  # (B, 1, d)
-        window, window_k, window_v = state.window.clone(), state.window_k.clone(), \
-            state.window_v.clone()
         for li, layer in enumerate(self.layers):
             n = layer.norm_attn(x)
             k, v = layer.keys_values(n)
-            window[li, rows, pos] = n[:, 0]
-            window_k[li, rows, :, pos] = k[:, :, 0]
-            window_v[li, rows, :, pos] = v[:, :, 0]
-            x = layer.attend(x, n, torch.cat([state.memory_k[li], window_k[li]], dim=2),
-                             torch.cat([state.memory_v[li], window_v[li]], dim=2), distance)
-        length = pos + 1
-        full = length == s.window  # a finished segment is the next one's memory
-        f = full.view(1, B, *([1] * (state.memory.dim() - 2)))
-        fk = full.view(1, B, *([1] * (state.memory_k.dim() - 2)))
-        new = ActingState(torch.where(f, window, state.memory), window,
-                          torch.where(fk, window_k, state.memory_k),
-                          torch.where(fk, window_v, state.memory_v), window_k, window_v,
-                          torch.where(full, 0, length))
-        return x[:, 0], new
+            state.window[li, rows, pos] = n[:, 0]
+            state.k[li, rows, :, W + pos] = k[:, :, 0]
+            state.v[li, rows, :, W + pos] = v[:, :, 0]
+            x = layer.attend(x, n, state.k[li], state.v[li], distance)
+        state.length = pos + 1
+        full = state.length == W  # a finished segment is the next one's memory
+        if bool(full.any()):
+            state.memory[:, full] = state.window[:, full]
+            state.k[:, full, :, :W] = state.k[:, full, :, W:]
+            state.v[:, full, :, :W] = state.v[:, full, :, W:]
+            state.length = torch.where(full, 0, state.length)
+        return x[:, 0], state
