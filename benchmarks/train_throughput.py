@@ -3,7 +3,7 @@ in one run, with the CPU time each part takes (what bounds the rest on a small m
 
     .venv/bin/python benchmarks/train_throughput.py [--iterations 3] [--variants cfohlr varibad]
         [--meta-episodes 5] [--peer-iterations 2] [--double-buffer] [--overlap-vae] [--device cuda]
-        [--sdvt-ratio 1.0] [--no-peer]
+        [--sdvt-ratio 1.0] [--no-peer] [--update-threads 1]
 
 sdvt and ldm (issue 34) go in --variants like the others: sdvt with every timed iteration virtual
 (--sdvt-ratio 1: the cost of SDVT's virtual iterations; its own schedule makes almost none
@@ -171,10 +171,14 @@ def main() -> None:
                         help="sdvt's probability that a timed iteration is virtual (virtual.ratio)")
     parser.add_argument("--no-peer", action="store_true",
                         help="skip the random-action and CleanRL-style rows (ratios to them blank)")
+    parser.add_argument("--update-threads", type=int, default=0,
+                        help="train.update_threads (0: all cores; 1 as the budget runs train)")
     parser.add_argument("--device", default="cpu",
                         help="the trainer's device (cuda: acting and updates on the GPU)")
     args = parser.parse_args()
-    cfg = dataclasses.replace(preset("ml10"), device=args.device)
+    cfg = preset("ml10")
+    cfg = dataclasses.replace(cfg, device=args.device, train=dataclasses.replace(
+        cfg.train, update_threads=args.update_threads))
     print(f"load average at start: {os.getloadavg()[0]:.1f}; {os.cpu_count()} CPUs; device {args.device}")
     print(f"{'what':<38} {'steps/s':>8} {'/peer':>6} {'/random':>8}  CPU-s per 10k steps")
     if args.no_peer:

@@ -18,7 +18,7 @@ from cfohlr.config_migration import ConfigFileError, upgrade_config
 from cfohlr.evaluate import EVAL_FILE, EvaluationError, aggregate, is_stale, read_eval
 from cfohlr.ship import CARD_FILE, LATENT_FILE, benchmark_label
 
-VARIANT_ORDER = ("cfohlr", "no_c2f", "no_hlc", "gmvae", "sdvt", "ldm", "varibad")
+VARIANT_ORDER = ("cfohlr", "no_c2f", "no_hlc", "gmvae", "sdvt", "ldm", "million", "varibad")
 BENCHMARK_ORDER = ("ml10", "ml45", "ml1", "smoke")
 EXPERIMENTS_DIR = "experiments"
 """Subfolder of the root whose checkpoints are experiments (research levers), reported apart."""

@@ -15,11 +15,11 @@ from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
 from cfohlr.ship import million_goal_given
 
-# The paper's claimed ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR above its SDVT and
-# LDM baselines, Tables 1-2) as (better, worse) pairs.
+# The paper's claimed ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR above its SDVT, LDM
+# and Million baselines, Tables 1-2) as (better, worse) pairs.
 PAPER_ORDER = (("cfohlr", "no_c2f"), ("cfohlr", "no_hlc"), ("no_c2f", "varibad"),
                ("no_hlc", "varibad"), ("cfohlr", "varibad"), ("cfohlr", "sdvt"),
-               ("cfohlr", "ldm"))
+               ("cfohlr", "ldm"), ("cfohlr", "million"))
 # Meta-World paper (Yu et al.), Table 1: ML10 meta-test success rates.
 ANCHORS_ML10_TEST = (("RL2", 35.8), ("MAML", 31.6), ("PEARL", 13.0))
 

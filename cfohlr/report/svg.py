@@ -14,8 +14,8 @@ from cfohlr.report.formatting import steps_short
 
 VARIANT_COLOURS = {"cfohlr": "#1f77b4", "no_c2f": "#ff7f0e", "no_hlc": "#2ca02c",
                    "gmvae": "#9467bd", "varibad": "#d62728", "sdvt": "#8c564b",
-                   "ldm": "#e377c2"}
-EXTRA_COLOURS = ("#7f7f7f", "#bcbd22", "#17becf")
+                   "ldm": "#e377c2", "million": "#17becf"}
+EXTRA_COLOURS = ("#7f7f7f", "#bcbd22", "#aec7e8")
 
 
 def line_colour(variant: str, i: int) -> str:
