@@ -25,7 +25,7 @@ LAUNCH_FIELDS: tuple[str, ...] = ("device", "train.checkpoint_every", "train.tor
 """Config fields ("section.name") that say how a run is launched (where it runs, the processes
 and threads that step and update, how often it saves), not what it learns from: free on
 --resume, never a setting in the report. The one list of them (issue 33); env.double_buffer
-and train.overlap_vae are not among them, since they change the numbers."""
+is not among them, since it changes the numbers."""
 
 
 @dataclass(frozen=True)
@@ -316,11 +316,6 @@ class TrainConfig:
     update_threads: int = 0
     """Torch threads for the PPO and VAE updates, when the env workers idle; 0 = all cores. Use 1
     when several runs share the machine (oversubscribed torch threads spin and slow everyone)."""
-    overlap_vae: bool = False
-    """Run each iteration's VAE update in a background thread while the policy update and the
-    next collection go on: the acting encoder is then one VAE update behind (except right after
-    a checkpoint), the policy noise has its own RNG stream, every phase runs on torch_threads,
-    and a progress row is written once its VAE update is over."""
 
 
 @dataclass(frozen=True)
@@ -769,8 +764,6 @@ def _million_problems(cfg: Config) -> list[str]:
     if cfg.env.double_buffer:
         return ["env.double_buffer = True: million reads every env's step in one lock-step "
                 "(--env.no-double-buffer)"]
-    if cfg.train.overlap_vae:
-        return ["train.overlap_vae = True: million has no VAE (--train.no-overlap-vae)"]
     return []
 
 

@@ -39,7 +39,6 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("env", "backend"): "local",
     ("env", "ray_actors"): 0,
     ("env", "double_buffer"): False,
-    ("train", "overlap_vae"): False,
     ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
     # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
     ("vae", "reduction"): "ours",
@@ -74,6 +73,8 @@ _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
     ("train", "final_action_std"): ...,  # any value: it was read only with the line above
     # Deleted after the redesign, once measured (a lever of cfohlr/experimental/: its settings).
     ("experimental", "vae_input_norm"): {"enabled": False},
+    # Deleted by issue 33: no machine measured showed a gain (docs/notebook/README.md).
+    ("train", "overlap_vae"): False,
 }
 
 

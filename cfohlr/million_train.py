@@ -62,8 +62,6 @@ class MillionTrainer(Trainer):
         self.instruction_rng = np.random.default_rng([cfg.seed, 0x1A1])
         self.remote = None
         self.virtual_rng = self.task_probs = None
-        self.overlap = False
-        self.vae_thread = self.vae_job = self.open_row = None
 
     # ---------------------------------------------------------------- one iteration
     def iteration(self) -> dict[str, float]:

@@ -17,7 +17,6 @@ checkpoint as it was, and holds a lock on its folder so that no second trainer w
 from __future__ import annotations
 
 import contextlib
-import copy
 import csv
 import dataclasses
 import math
@@ -25,7 +24,6 @@ import os
 import signal
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -229,7 +227,6 @@ class Trainer:
         except BaseException:
             self.sampler.close()
             raise
-        self.acting = copy.deepcopy(self.agent) if self.overlap else self.agent
 
     def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
         """Benchmark, sampler, agent, normalisers, optimisers, buffers and RNG streams of a
@@ -278,25 +275,11 @@ class Trainer:
         self.virtual_rng = np.random.default_rng([cfg.seed, 0x5D7]) if cfg.virtual_kind else None
         self.task_probs = (RunningMeanStd((self.n_components,)) if cfg.virtual_kind == "sdvt"
                            else None)
-        # train.overlap_vae: the VAE update runs in a thread (on torch's global RNG and its own
-        # buffer draws) while the main thread updates the policy (self.generator) and collects
-        # with `acting`, a copy of the agent whose policy noise has its own stream.
-        self.overlap = cfg.train.overlap_vae
-        self.vae_generator = torch.Generator().manual_seed(cfg.seed + 1) if self.overlap else self.generator
-        self.noise_generator = (torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
-                                if self.overlap else None)
-        self.vae_thread: ThreadPoolExecutor | None = None
-        self.vae_job: Future | None = None
-        self.open_row: tuple | None = None  # progress_row's arguments while its VAE update runs
 
     # ---------------------------------------------------------------- one iteration (Algorithm 1)
-    def iteration(self) -> dict[str, float] | None:
+    def iteration(self) -> dict[str, float]:
         """Collect n_envs meta-episodes -> VAE update -> policy rewards -> GAE -> PPO update ->
-        normaliser statistics -> the progress row.
-
-        train.overlap_vae: the VAE update starts in the background and runs on through the next
-        iteration's collection; the row returned is then the previous iteration's, completed by
-        its VAE metrics (None on the first iteration; finish_vae() completes the last)."""
+        normaliser statistics -> the progress row."""
         t0 = time.perf_counter()
         tasks = self.task_sampler.sample()
         torch.set_num_threads(self.cfg.train.torch_threads)
@@ -304,16 +287,9 @@ class Trainer:
         t_collect = time.perf_counter() - t0
         encoder_frozen = encoder_freeze.frozen(self.cfg.experimental.encoder_freeze,
                                                self.state.env_steps)
-        if self.overlap:
-            # One thread count for every phase: the two threads' ops share torch's pool size,
-            # and a kernel's reduction order may depend on it.
-            done = self.finish_vae()
-            self.vae_job = self._vae_thread().submit(self.update_vae, batch, encoder_frozen)
-            vae_metrics: dict[str, float] = {}
-        else:
-            # Updates run while the env workers idle, so they may use every core.
-            torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
-            vae_metrics = self.update_vae(batch, encoder_frozen)
+        # Updates run while the env workers idle, so they may use every core.
+        torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
+        vae_metrics = self.update_vae(batch, encoder_frozen)
         rewards = self.policy_rewards(batch.storage, batch.real)
         advantages, returns = compute_gae(rewards, batch.storage.values, batch.last_value,
                                           self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
@@ -324,50 +300,20 @@ class Trainer:
         self.state.iteration += 1
         self.state.env_steps += batch.storage.rewards.numel()
         self.state.wall_time_s += elapsed
-        if not self.overlap:
-            return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
-        self.acting.copy_part_from(self.agent, vae=False)
-        self.open_row = (batch, elapsed, t_collect, lr, ppo_metrics, dataclasses.replace(self.state))
-        return done
-
-    def finish_vae(self) -> dict[str, float] | None:
-        """train.overlap_vae: wait for the VAE update in flight, give its encoder to the acting
-        copy, and return the progress row it completes, checked (None when none was in flight).
-        Raises TrainingDiverged like a lock-step iteration."""
-        if self.vae_job is None:
-            return None
-        vae_metrics = self.vae_job.result()  # re-raises what the update raised
-        self.vae_job = None
-        self.acting.copy_part_from(self.agent, vae=True)
-        assert self.open_row is not None
-        *args, state = self.open_row
-        self.open_row = None
-        now, self.state = self.state, state  # the row describes the iteration that made it
-        try:
-            row = self.progress_row(*args, vae_metrics)
-            self._check_finite(row)  # here, while no update is in flight
-        finally:
-            self.state = now
-        return row
-
-    def _vae_thread(self) -> ThreadPoolExecutor:
-        if self.vae_thread is None:
-            self.vae_thread = ThreadPoolExecutor(1, thread_name_prefix="cfohlr-vae")
-        return self.vae_thread
+        return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
 
     @torch.no_grad()
     def collect(self, tasks: list[TaskSpec]) -> Collected:
         """One meta-episode on each env through the acting loop (cfohlr.rollout), filling the
         storage step by step, and the value of the state after the last step (the meta-episode
         ends in a truncation, so it is bootstrapped)."""
-        cfg, dev, agent = self.cfg, self.device, self.acting
+        cfg, dev, agent = self.cfg, self.device, self.agent
         instr = torch.stack([self.instr[t.category] for t in tasks]).to(dev)
         obs_rms = self.obs_rms if cfg.ppo.norm_obs else None
         plan = None
         if self.remote is not None:
             # Ray actors run the same loop on their envs with this iteration's weights.
-            storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr,
-                                                                 self.noise_generator)
+            storage, final_obs, final_feat = self.remote.collect(agent, obs_rms, tasks, instr, None)
         else:
             storage = MetaEpisodeStorage.empty(cfg.env.meta_episode_len, cfg.env.n_envs,
                                                self.sampler.obs_dim, self.sampler.act_dim,
@@ -376,8 +322,7 @@ class Trainer:
             reward_fn = (None if plan is None
                          else virtual.reward_hook(agent, plan, cfg.decoder_dropout_rate))
             out = run_batch(agent, self.sampler, tasks, instr, obs_rms,
-                            on_step=storage_hook(storage), noise_generator=self.noise_generator,
-                            reward_fn=reward_fn)
+                            on_step=storage_hook(storage), reward_fn=reward_fn)
             final_obs, final_feat = out.final_obs.to(dev), out.final_feat
         final_obs = obs_rms.normalize(final_obs) if obs_rms is not None else final_obs
         last_value = agent.value(final_obs, final_feat, instr).cpu()
@@ -412,7 +357,7 @@ class Trainer:
                                 s.next_obs[:, real], s.rollout_done[:, real], category, task_id,
                                 task_goal)
         return vae_update(self.agent, self.vae_opt, self.vae_buffer, self.cfg,
-                          generator=self.vae_generator, device=self.device, train=not encoder_frozen)
+                          generator=self.generator, device=self.device, train=not encoder_frozen)
 
     def policy_rewards(self, storage: MetaEpisodeStorage, real: torch.Tensor | None = None
                        ) -> torch.Tensor:
@@ -522,8 +467,6 @@ class Trainer:
             with deterministic_algorithms(self.device):
                 self._loop(total, until)
         finally:
-            if self.vae_thread is not None:
-                self.vae_thread.shutdown(wait=True)
             self.sampler.close()
             if self.remote is not None:
                 self.remote.close()
@@ -548,13 +491,9 @@ class Trainer:
             while self.state.env_steps < total and not self.stop_requested:
                 self._record(self.iteration(), bar)
                 if self.state.iteration % cfg.train.checkpoint_every == 0:
-                    # A checkpoint holds no update in flight (and the acting encoder is the
-                    # agent's after it), so a resumed run goes on as this one does.
-                    self._record(self.finish_vae(), bar)
                     self.save()
                 if until is not None and until(self):
                     break
-            self._record(self.finish_vae(), bar)
             self.save()
         finally:
             if bar is not None:
@@ -562,12 +501,9 @@ class Trainer:
             if self.tb is not None:
                 self.tb.close()
 
-    def _record(self, row: dict[str, float] | None, bar: Any) -> None:
+    def _record(self, row: dict[str, float], bar: Any) -> None:
         """Check a finished iteration's row, append it to progress.csv and TensorBoard, show it."""
-        if row is None:
-            return
-        if not self.overlap:  # finish_vae checked it
-            self._check_finite(row)
+        self._check_finite(row)
         self._log(row)
         if bar is not None:
             n_roll = self.cfg.env.n_roll
@@ -657,9 +593,6 @@ class Trainer:
         """optim.pt: the optimisers' and RNGs' states, and what else a resume goes on from."""
         optim = {"ppo": self.ppo_opt.state_dict(), "vae": self.vae_opt.state_dict(),
                  "torch_rng": torch.get_rng_state(), "generator": self.generator.get_state()}
-        if self.overlap:
-            optim["vae_generator"] = self.vae_generator.get_state()
-            optim["noise_generator"] = self.noise_generator.get_state()
         if self.task_probs is not None:
             optim["task_probs"] = dict(self.task_probs.state_dict())
         readout = self.goal_readout
@@ -706,9 +639,6 @@ class Trainer:
             self.vae_opt.load_state_dict(ck.optim_state["vae"])
             torch.set_rng_state(ck.optim_state["torch_rng"].cpu())
             self.generator.set_state(ck.optim_state["generator"].cpu())
-            if self.overlap and "vae_generator" in ck.optim_state:
-                self.vae_generator.set_state(ck.optim_state["vae_generator"].cpu())
-                self.noise_generator.set_state(ck.optim_state["noise_generator"].cpu())
             if self.task_probs is not None and "task_probs" in ck.optim_state:
                 self.task_probs.load_state_dict(
                     {k: v.cpu() for k, v in ck.optim_state["task_probs"].items()})

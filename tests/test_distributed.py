@@ -85,7 +85,7 @@ def test_ray_collect_is_the_local_collect(tmp_path: Path, actors: int, workers: 
                                           for v in [*remote.agent.state_dict().values(),
                                                     *remote.obs_rms.state_dict().values()])
         assert stats.returned_bytes > 0 and stats.noise_bytes == 2 * H * 4 * 4 * 4
-        # The noise from a generator of its own (train.overlap_vae), as run_batch takes it; the
+        # The noise from a generator of its own, as run_batch takes it; the
         # global RNG is then left alone.
         instr = torch.stack([local.instr[t.category] for t in tasks])
         ref = MetaEpisodeStorage.empty(2 * H, 4, 39, 4, local.agent.latent_feat_dim)

@@ -358,16 +358,16 @@ def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tm
             "alone: ppo.anneal_lr (c0: true, v0: false).") in text
     assert "update_threads" not in text
     older = json.loads((base / "v0" / "config.json").read_text())
-    del older["train"]["overlap_vae"], older["env"]["backend"]  # saved before these existed
+    del older["vae"]["grad_clip"], older["env"]["backend"]  # saved before these existed
     (base / "v0" / "config.json").write_text(json.dumps(older))
     config["ppo"]["anneal_lr"] = False
     changed.write_text(json.dumps(config))
     text, _ = report.build_report(base, tmp_path / "results.md")
     assert "not all trained with the same settings" not in text  # absent = the old behaviour
-    config["train"]["overlap_vae"] = True
+    config["vae"]["grad_clip"] = 0.5
     changed.write_text(json.dumps(config))
     text, _ = report.build_report(base, tmp_path / "results.md")
-    assert "alone: train.overlap_vae (c0: true, v0: false)." in text
+    assert "alone: vae.grad_clip (c0: 0.5, v0: 0.0)." in text
 
 
 def test_report_lists_experiments_in_their_own_section(shipped: Path, tmp_path: Path) -> None:

@@ -88,31 +88,6 @@ def test_same_seed_gives_same_first_iterations(tmp_path):
         assert {k: v for k, v in x.items() if k not in skip} == {k: v for k, v in y.items() if k not in skip}
 
 
-def test_overlapped_vae_update_repeats_and_resumes_alike(tmp_path):
-    """train.overlap_vae: the VAE update runs in a thread beside PPO and the next collection.
-    Same seed, same rows and weights; a run stopped at a checkpoint and resumed matches the
-    uninterrupted one; every iteration gets its row, with the lock-step run's columns."""
-    skip = {"wall_time_s", "steps_per_s", "collect_steps_per_s"}
-
-    def run(name, iterations, resume=False):
-        cfg = smoke(iterations, checkpoint_every=2, overlap_vae=True)
-        Trainer(cfg, tmp_path / name, resume=resume, quiet=True).run()
-        return [{k: v for k, v in r.items() if k not in skip}
-                for r in rows(tmp_path / name / "progress.csv")]
-
-    a, b = run("a", 5), run("b", 5)
-    assert a == b and [r["iteration"] for r in a] == [str(i) for i in range(1, 6)]
-    wa = load_file(str(tmp_path / "a" / "checkpoint" / "model.safetensors"))
-    wb = load_file(str(tmp_path / "b" / "checkpoint" / "model.safetensors"))
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    run("c", 4)
-    assert run("c", 5, resume=True) == a
-    wc = load_file(str(tmp_path / "c" / "checkpoint" / "model.safetensors"))
-    assert all(torch.equal(wa[k], wc[k]) for k in wa)
-    Trainer(smoke(1), tmp_path / "lock", quiet=True).run()
-    assert set(rows(tmp_path / "lock" / "progress.csv")[0]) - skip == set(a[0])
-
-
 def wait_for(path: Path, timeout: float = 120) -> None:
     end = time.time() + timeout
     while not path.exists():

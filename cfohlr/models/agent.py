@@ -252,16 +252,6 @@ class Agent(nn.Module):
         """Encoder, prior and decoders (trained by vae_loss). Disjoint from policy_parameters."""
         return self._params_of(_VAE_PARTS)
 
-    @torch.no_grad()
-    def copy_part_from(self, other: Agent, vae: bool) -> None:
-        """Copy from an agent of the same config either its VAE parts (encoder, prior, decoders)
-        or everything else (policy parts, the belief normaliser): the trainer's acting copy
-        takes each side when that side's update is over (train.overlap_vae)."""
-        for (name, mine), theirs in zip(self.state_dict().items(), other.state_dict().values(),
-                                        strict=True):
-            if (name.split(".")[0] in _VAE_PARTS) == vae:
-                mine.copy_(theirs)
-
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per part (0 for parts the variant lacks), plus 'vae', 'policy', 'total'."""
         counts = {name: 0 for name in (*_VAE_PARTS, *_POLICY_PARTS)}

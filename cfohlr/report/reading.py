@@ -163,7 +163,8 @@ def _paper_order(r2: dict[str, stats.Interval], split: str) -> list[str]:
     separated = [(a, b) for a, b in agree if _overlap(r2[a], r2[b]) is False]
     listed = "; ".join(f"{a} vs {b}: {pct(r2[a].estimate)}% vs {pct(r2[b].estimate)}%"
                        for a, b in pairs)
-    return [f"The paper's ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR > SDVT, LDM) on {split} "
+    return [f"The paper's ordering (CFOHLR > w/o C2F, w/o HLC > VariBAD; CFOHLR > SDVT, LDM, "
+            f"Million) on {split} "
             f"rollout-2 success: {len(agree)} of the {len(pairs)} pairs present have "
             f"their means in the paper's order, {len(separated)} of them with "
             f"non-overlapping 95% intervals ({listed})."]
