@@ -32,10 +32,10 @@ from cfohlr.experimental import oracle
 from cfohlr.models.factory import build_modules
 from cfohlr.models.million_policy import MillionActor
 from cfohlr.rollout import run_batch
-from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
+from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
-from cfohlr.train import TaskSampler, Trainer
+from cfohlr.train import Trainer
 
 
 class MillionTrainer(Trainer):

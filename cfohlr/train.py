@@ -44,7 +44,7 @@ from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
 from cfohlr.models.normalization import RunningMeanStd
 from cfohlr.rollout import run_batch, storage_hook
-from cfohlr.tasks import Benchmark, Sampler, TaskSpec, load_benchmark
+from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
 from cfohlr.tasks.instructions import ALL_CLASSES
 
@@ -85,36 +85,6 @@ def check_run_folder(out: str | Path, resume: bool) -> None:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise RunFolderError(f"--out {out} exists and is not a cfohlr run folder (it holds {shown}); "
                              "choose a new or empty folder")
-
-
-class TaskSampler:
-    """Draws the n_envs tasks of an iteration: groups of `per_category` instances of one category,
-    so the local contrastive loss has negatives (other tasks of the same category)."""
-
-    def __init__(self, tasks: tuple[TaskSpec, ...], n_envs: int, per_category: int, seed: int):
-        self.by_category: dict[str, list[TaskSpec]] = {}
-        for task in tasks:
-            self.by_category.setdefault(task.category, []).append(task)
-        self.n_envs = n_envs
-        self.per_category = max(1, min(per_category, n_envs))
-        self.rng = np.random.default_rng(seed)
-
-    def sample(self) -> list[TaskSpec]:
-        names = list(self.by_category)
-        n_groups = math.ceil(self.n_envs / self.per_category)
-        # Distinct categories while there are enough; more groups than categories reuse them.
-        order = np.concatenate([self.rng.permutation(len(names))
-                                for _ in range(math.ceil(n_groups / len(names)))])[:n_groups]
-        counts: dict[str, int] = {}
-        for g, c in enumerate(order):
-            n = min(self.per_category, self.n_envs - g * self.per_category)
-            counts[names[c]] = counts.get(names[c], 0) + n
-        chosen: list[TaskSpec] = []
-        for name, n in counts.items():
-            pool = self.by_category[name]
-            idx = self.rng.choice(len(pool), size=n, replace=n > len(pool))
-            chosen.extend(pool[i] for i in idx)
-        return chosen
 
 
 @dataclasses.dataclass

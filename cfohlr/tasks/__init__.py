@@ -14,7 +14,7 @@ from cfohlr.tasks.benchmarks import (
 from cfohlr.tasks.instructions import ALL_CLASSES, load_instructions
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 from cfohlr.tasks.sampler import ACT_DIM, OBS_DIM, Sampler, SamplerError, StepResult, open_sampler
-from cfohlr.tasks.selection import TaskSelectionError, find_task, select_tasks
+from cfohlr.tasks.selection import TaskSampler, TaskSelectionError, find_task, select_tasks
 
 __all__ = [
     "ACT_DIM",
@@ -27,6 +27,7 @@ __all__ = [
     "Sampler",
     "SamplerError",
     "StepResult",
+    "TaskSampler",
     "TaskSelectionError",
     "TaskSpec",
     "find_task",

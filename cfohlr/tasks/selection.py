@@ -1,9 +1,13 @@
 """Choosing tasks of a benchmark by split, class and instance, and finding one by its id
-("test:push-v3/3"); a bad choice is a TaskSelectionError whose message lists the valid ones."""
+("test:push-v3/3"); a bad choice is a TaskSelectionError whose message lists the valid ones.
+TaskSampler draws the tasks of each training iteration."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+
+import numpy as np
 
 from cfohlr.tasks.benchmarks import Benchmark, TaskSpec
 
@@ -67,3 +71,33 @@ def find_task(benchmark: Benchmark, task_id: str, split: str | None = None) -> T
         raise TaskSelectionError(f"task {task_id!r} is in both splits of {benchmark.name}; "
                                  f"write train:{text} or test:{text}")
     return hits[0]
+
+
+class TaskSampler:
+    """Draws the n_envs tasks of an iteration: groups of `per_category` instances of one category,
+    so the local contrastive loss has negatives (other tasks of the same category)."""
+
+    def __init__(self, tasks: tuple[TaskSpec, ...], n_envs: int, per_category: int, seed: int):
+        self.by_category: dict[str, list[TaskSpec]] = {}
+        for task in tasks:
+            self.by_category.setdefault(task.category, []).append(task)
+        self.n_envs = n_envs
+        self.per_category = max(1, min(per_category, n_envs))
+        self.rng = np.random.default_rng(seed)
+
+    def sample(self) -> list[TaskSpec]:
+        names = list(self.by_category)
+        n_groups = math.ceil(self.n_envs / self.per_category)
+        # Distinct categories while there are enough; more groups than categories reuse them.
+        order = np.concatenate([self.rng.permutation(len(names))
+                                for _ in range(math.ceil(n_groups / len(names)))])[:n_groups]
+        counts: dict[str, int] = {}
+        for g, c in enumerate(order):
+            n = min(self.per_category, self.n_envs - g * self.per_category)
+            counts[names[c]] = counts.get(names[c], 0) + n
+        chosen: list[TaskSpec] = []
+        for name, n in counts.items():
+            pool = self.by_category[name]
+            idx = self.rng.choice(len(pool), size=n, replace=n > len(pool))
+            chosen.extend(pool[i] for i in idx)
+        return chosen
