@@ -343,8 +343,11 @@ def write_card(ck: ckpt_io.Checkpoint, report: dict[str, Any], folder: Path, *, 
         def fmt(v: float | None) -> str:
             return "n/a (fewer than 2 labels)" if v is None else f"{v:+.3f}"
 
+        what = ("the transformer's outputs (Million has no posterior: its 64-d output stands "
+                "in for the belief), one per agent step" if cfg.variant == "million"
+                else "the posterior-mean latents z_t")
         lines += ["## Task latents", "",
-                  f"Silhouette scores of the posterior-mean latents z_t ({latents['split']} split, "
+                  f"Silhouette scores of {what} ({latents['split']} split, "
                   f"{latents['episodes']} meta-episodes (up to {latents['goals']} goals per "
                   f"class), every {latents['stride']}th step, "
                   f"{scores['n_points']} points; in [-1, 1], higher is better separated): by task "

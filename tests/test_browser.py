@@ -83,11 +83,30 @@ def _make_checkpoint(path: Path, seed: int = 0, task_class: str = "reach-v3") ->
         "1,320,1.5,0.0,0.25,0.25,60.0,65.0\n2,640,3.0,0.25,0.5,0.5,70.0,75.0\n")
 
 
+def _make_million_checkpoint(path: Path) -> None:
+    """Million's agent with random weights, given the goal (its own setting)."""
+    from cfohlr import checkpoint as ckpt_io
+    from cfohlr.config import preset
+    from cfohlr.models.factory import build_modules
+
+    cfg = dataclasses.replace(preset("smoke"), variant="million")
+    torch.manual_seed(0)
+    sizes = {"obs_dim": 39, "act_dim": 4, "instr_dim": 0, "n_components": 1}
+    agent, obs_rms, scaler = build_modules(cfg, **sizes)
+    ckpt_io.save(path, cfg, {**sizes, "variant": "million", "benchmark": "smoke", "seed": 0,
+                             "iteration": 2, "env_steps": 640, "wall_time_s": 3.0},
+                 agent, obs_rms, scaler)
+    (path / "progress.csv").write_text(
+        "iteration,env_steps,wall_time_s,success_r1,success_r2,success_max,return_r1,return_r2\n"
+        "1,320,1.5,0.0,0.25,0.25,60.0,65.0\n2,640,3.0,0.25,0.5,0.5,70.0,75.0\n")
+
+
 @pytest.fixture(scope="module")
 def roots(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("browser")
     for i, (name, task_class) in enumerate(CHECKPOINTS.items()):
         _make_checkpoint(base / "checkpoints" / name, seed=i, task_class=task_class)
+    _make_million_checkpoint(base / "checkpoints" / "smoke-million-s0")
     return base
 
 
@@ -271,12 +290,12 @@ def _picker(page: sync_api.Page) -> sync_api.Locator:
     return page.locator("[data-testid='stSidebar'] [data-testid='stSelectbox']").first
 
 
-def _pick(page: sync_api.Page, name: str) -> None:
+def _pick(page: sync_api.Page, name: str, group: str = "smoke") -> None:
     """Choose a checkpoint in the sidebar as a user does: open, type to filter, Enter."""
     picker = _picker(page)
     picker.click()
     page.keyboard.type(name)
-    page.get_by_role("option", name=f"smoke · {name}").wait_for()
+    page.get_by_role("option", name=f"{group} · {name}").wait_for()
     page.keyboard.press("Enter")
     page.wait_for_timeout(500)
     _settled(page)
@@ -629,6 +648,36 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     assert Path(_shown_checkpoint(page)).name == "smoke-a-s0"
     assert _selected(page, "Task class") == shown["task"]
     assert {k: _query(page)[k] for k in shown} == shown
+
+
+@pytest.mark.slow
+def test_a_million_checkpoint_runs_on_every_page(page: sync_api.Page, server: str) -> None:
+    """Issue 35: Million's agent behind the same pages, labelled as given the goal; its gate
+    page says there is no gate; its latents, replay and evaluation run."""
+    _open(page, server, "overview")
+    _pick(page, "smoke-million-s0", group="smoke (goal given)")
+    assert page.get_by_text("given the hidden goal").first.is_visible()
+    _go(page, "gates")
+    page.get_by_text("no instruction gate").first.wait_for()
+    _go(page, "latents")
+    page.get_by_role("button", name="Collect and show").click()
+    page.locator("[data-testid='stPlotlyChart']").first.wait_for()
+    _settled(page)
+    _no_exception(page)
+    _go(page, "replay")
+    if page.get_by_role("button", name="Record", exact=True).count():
+        page.get_by_role("button", name="Record", exact=True).click()
+    _playback(page, "Play")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
+        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 3)")
+    _playback(page, "Pause")
+    _no_exception(page)
+    _go(page, "evaluation")
+    page.locator("[data-testid='stExpander'] summary").filter(has_text="Run an evaluation").click()
+    _evaluate(page, 1)
+    _no_exception(page)
+    assert Path(_shown_checkpoint(page)).name == "smoke-million-s0"
 
 
 def test_training_run_shows_live_progress_and_finishes(page: sync_api.Page, server: str) -> None:

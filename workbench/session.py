@@ -149,7 +149,9 @@ def _initial_choice(listed: list[checkpoints.Entry], options: list[str]) -> str:
     if best is not None and str(best) in options:
         return str(best)
     newest = checkpoints.find_checkpoints()
-    return str(newest[0]) if newest else OTHER
+    # The newest, but not one given the goal while another is there (it is never the default).
+    hidden = [p for p in newest if not checkpoints.is_goal_given(p)]
+    return str((hidden or newest)[0]) if newest else OTHER
 
 
 def to_url(param: str, value: str | None) -> None:
