@@ -539,6 +539,19 @@ def _playback(page: sync_api.Page, value: str) -> None:
     group.get_by_role("radio", name=value, exact=True).click()
 
 
+def _record_and_play(page: sync_api.Page, past: int) -> None:
+    """On Replay: record (unless a recording is shown), play until the frame readout is past
+    `past`, then pause."""
+    if page.get_by_role("button", name="Record", exact=True).count():
+        page.get_by_role("button", name="Record", exact=True).click()
+    _playback(page, "Play")
+    page.wait_for_function(
+        "n => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
+        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > n)",
+        arg=past)
+    _playback(page, "Pause")
+
+
 def _replay_renders(page: sync_api.Page, watch: Watch) -> None:
     """The page is still there a few player updates later (a blanked page lost its heading),
     with no exception and no console error."""
@@ -616,13 +629,7 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     _open(page, server, "overview")
     _pick(page, "smoke-a-s0")
     _go(page, "replay")
-    if page.get_by_role("button", name="Record", exact=True).count():
-        page.get_by_role("button", name="Record", exact=True).click()
-    _playback(page, "Play")
-    page.wait_for_function(
-        "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
-        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 5)")
-    _playback(page, "Pause")
+    _record_and_play(page, past=5)
     page.wait_for_function("() => new URL(location.href).searchParams.get('frame')")
     # Paused, the page and its URL come to name one frame and stay there. Under load the
     # frame readout may trail the URL for a moment (once 12 against 24 after 1.5 s, with two
@@ -665,13 +672,7 @@ def test_a_million_checkpoint_runs_on_every_page(page: sync_api.Page, server: st
     _settled(page)
     _no_exception(page)
     _go(page, "replay")
-    if page.get_by_role("button", name="Record", exact=True).count():
-        page.get_by_role("button", name="Record", exact=True).click()
-    _playback(page, "Play")
-    page.wait_for_function(
-        "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
-        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 3)")
-    _playback(page, "Pause")
+    _record_and_play(page, past=3)
     _no_exception(page)
     _go(page, "evaluation")
     page.locator("[data-testid='stExpander'] summary").filter(has_text="Run an evaluation").click()
