@@ -35,6 +35,11 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
 # env.double_buffer stays out too: it orders the envs' stepping (per-row results equal to
 # ~1e-7), and the shipped runs differ in it by machine, not by method.
 _NOT_A_SETTING = {"variant", "seed", *LAUNCH_FIELDS, "env.double_buffer"}
+# Config sections only some variants read (older config.json files lack them): compared among
+# those variants' checkpoints alone.
+_VARIANT_SECTIONS = {"million": {"million"}, "virtual": {"sdvt", "ldm"},
+                     "virtual.schedule": {"sdvt"}, "virtual.ratio_per_1e8": {"sdvt"},
+                     "virtual.beta": {"ldm"}}
 
 
 def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
@@ -44,13 +49,22 @@ def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
     for g in groups:
         for m in g.members:
             for key, value in m.config.items():
+                if key in _VARIANT_SECTIONS and m.variant not in _VARIANT_SECTIONS[key]:
+                    continue  # another variant's section: not read by this one
                 items = value.items() if isinstance(value, dict) else [(None, value)]
                 for name, v in items:
                     full = key if name is None else f"{key}.{name}"
+                    if full in _VARIANT_SECTIONS and m.variant not in _VARIANT_SECTIONS[full]:
+                        continue
                     flat.setdefault(full, {})[m.name] = v
-    n = sum(len(g.members) for g in groups)
+
+    def readers(k: str) -> int:
+        """How many of the checkpoints read field k."""
+        only = _VARIANT_SECTIONS.get(k, _VARIANT_SECTIONS.get(k.split(".")[0]))
+        return sum(len(g.members) for g in groups if only is None or g.variant in only)
+
     return {k: v for k, v in flat.items() if k not in _NOT_A_SETTING
-            and (len(v) < n or len({json.dumps(x, sort_keys=True) for x in v.values()}) > 1)}
+            and (len(v) < readers(k) or len({json.dumps(x, sort_keys=True) for x in v.values()}) > 1)}
 
 
 def honest_reading(groups: Sequence[Group]) -> list[str]:
