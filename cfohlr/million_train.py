@@ -30,10 +30,8 @@ from cfohlr.algo import vmpo
 from cfohlr.algo.token_windows import TokenRecorder, Windows
 from cfohlr.experimental import oracle
 from cfohlr.models.factory import build_modules
-from cfohlr.models.million_policy import MillionActor
 from cfohlr.rollout import run_batch
 from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
-from cfohlr.tasks.goals import task_goals
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
 from cfohlr.train import Trainer
 
@@ -101,14 +99,11 @@ class MillionTrainer(Trainer):
     def collect(self, tasks: list[TaskSpec]) -> tuple[Windows, MetaEpisodeStats]:
         """One meta-episode per env (tasks: n_envs TaskSpecs): the recorded windows and the
         loop's per-rollout returns and success."""
-        cfg = self.cfg
         policy = self.agent
         recorder = TokenRecorder(len(tasks), policy.act_dim, policy.agent.shape.window,
                                  torch.tensor([t.category_index for t in tasks]))
-        goals = task_goals(tasks) if cfg.million.goal_in_instruction else None
-        actor = MillionActor(policy.agent, tasks, cfg.env.horizon, cfg.env.n_roll, goals=goals,
-                             action_repeat=cfg.million.action_repeat, rng=self.instruction_rng,
-                             recorder=recorder, generator=self.generator)
+        actor = policy.bind(tasks, self.cfg.env.horizon, self.cfg.env.n_roll,
+                            rng=self.instruction_rng, recorder=recorder, generator=self.generator)
         out = run_batch(actor, self.sampler, tasks, None)
         return recorder.windows(), out.stats
 
