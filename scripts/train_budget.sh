@@ -9,7 +9,7 @@
 # Environment: PRESET (ml10), BUDGET (2000000 env steps), RUNS ("variant:seed ..."),
 # LANES (2 parallel runs; each uses one torch thread for its updates), EXTRA (more
 # `cfohlr train` arguments for new runs), RUNS_DIR (runs), SHIP_TO (a folder: ship each run
-# that reached the budget into SHIP_TO/NAME, evaluated on both splits with 40 goals per class;
+# that reached the budget into SHIP_TO/NAME, evaluated on both splits with SHIP_GOALS (40) goals per class;
 # where run folders do not outlive a session, the shipped copy is what can be committed).
 set -u
 PRESET=${PRESET:-ml10}
@@ -17,6 +17,7 @@ BUDGET=${BUDGET:-2000000}
 RUNS=${RUNS:-"cfohlr:0 no_hlc:0 cfohlr:1 no_hlc:1 no_c2f:0 varibad:0 varibad:1"}
 LANES=${LANES:-2}
 EXTRA=${EXTRA:-}
+SHIP_GOALS=${SHIP_GOALS:-40}
 RUNS_DIR=${RUNS_DIR:-runs}
 CFOHLR=${CFOHLR:-$(dirname "$0")/../.venv/bin/cfohlr}
 mkdir -p "$RUNS_DIR"
@@ -36,7 +37,7 @@ train_one() {  # variant seed
     local status=$?
     echo "$(date -u +%FT%TZ) $out exited with $status"
     if [ "$status" -eq 0 ] && [ -n "${SHIP_TO:-}" ]; then
-        "$CFOHLR" ship "$out" --out "$SHIP_TO/$(basename "$out")" --split both --goals 40 --quiet \
+        "$CFOHLR" ship "$out" --out "$SHIP_TO/$(basename "$out")" --split both --goals "$SHIP_GOALS" --quiet \
             >> "$out.log" 2>&1
         echo "$(date -u +%FT%TZ) $out shipped to $SHIP_TO with $?"
     fi
