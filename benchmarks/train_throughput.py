@@ -2,7 +2,7 @@
 in one run, with the CPU time each part takes (what bounds the rest on a small machine).
 
     .venv/bin/python benchmarks/train_throughput.py [--iterations 3] [--variants cfohlr varibad]
-        [--meta-episodes 5] [--peer-iterations 2] [--double-buffer] [--device cuda]
+        [--meta-episodes 5] [--peer-iterations 2] [--device cuda]
         [--sdvt-ratio 1.0] [--no-peer] [--update-threads 1]
 
 sdvt and ldm (issue 34) go in --variants like the others: sdvt with every timed iteration virtual
@@ -13,7 +13,7 @@ acting is the collect phase, its V-MPO update the "PPO" column (it has no VAE).
 Rows, all on the ML10 train mix (one task of each of the 10 classes, goal hidden):
 - the sampler with random actions (10 envs, the config's workers), over --meta-episodes;
 - the trainer per variant, end to end (collection + VAE update + PPO update; the first iteration,
-  which builds the envs, is left out), lock-step, and with env.double_buffer (--double-buffer);
+  which builds the envs, is left out);
 - benchmarks/cleanrl_ppo.py, a plain single-file PPO (SyncVectorEnv over the same 10 envs in one
   process, 256-256 MLP, 2048 steps per env, 10 epochs x 32 minibatches), first iteration left out;
 - the ratios trainer / peer and trainer / random.
@@ -158,8 +158,6 @@ def main() -> None:
     parser.add_argument("--meta-episodes", type=int, default=5, help="random-action meta-episodes")
     parser.add_argument("--peer-iterations", type=int, default=2,
                         help="CleanRL-style PPO iterations after one warm-up")
-    parser.add_argument("--double-buffer", action="store_true",
-                        help="also time the trainer with env.double_buffer")
     parser.add_argument("--sdvt-ratio", type=float, default=1.0,
                         help="sdvt's probability that a timed iteration is virtual (virtual.ratio)")
     parser.add_argument("--no-peer", action="store_true",
@@ -183,21 +181,17 @@ def main() -> None:
               f"{random_rate / peer['steps_per_s']:>6.2f} {1:>8.2f}  workers {random_cpu:.1f}")
         print(f"{'CleanRL-style PPO (one process)':<38} {peer['steps_per_s']:>8,.0f} {1:>6.2f} "
               f"{peer['steps_per_s'] / random_rate:>8.2f}  main {peer['main_cpu']:.1f}")
-    modes = [("", False)] + ([(" double-buffered", True)] if args.double_buffer else [])
     for variant in args.variants:
-        for label, db in modes:
-            virtual = (VirtualConfig(ratio=args.sdvt_ratio, ratio_per_1e8=0.0)
-                       if variant == "sdvt" else VirtualConfig())
-            vcfg = dataclasses.replace(cfg, variant=variant, virtual=virtual,
-                                       env=dataclasses.replace(cfg.env, double_buffer=db))
-            r = trainer_rate(vcfg, max(1, args.iterations))
-            name = f"trainer {variant}{label}"
-            split = (f" (acting {r['collect_cpu']:.1f}, VAE {r['vae_cpu']:.1f}, "
-                     f"PPO {r['ppo_cpu']:.1f})")
-            print(f"{name:<38} {r['steps_per_s']:>8,.0f} {r['steps_per_s'] / peer['steps_per_s']:>6.2f} "
-                  f"{r['steps_per_s'] / random_rate:>8.2f}  main {r['main_cpu']:.1f}{split} + workers "
-                  f"{r['workers_cpu']:.1f}; wall s: collect {r['collect_wall']:.1f}"
-                  + f", VAE {r['vae_wall']:.1f}, PPO {r['ppo_wall']:.1f}")
+        virtual = (VirtualConfig(ratio=args.sdvt_ratio, ratio_per_1e8=0.0)
+                   if variant == "sdvt" else VirtualConfig())
+        r = trainer_rate(dataclasses.replace(cfg, variant=variant, virtual=virtual),
+                         max(1, args.iterations))
+        name = f"trainer {variant}"
+        split = f" (acting {r['collect_cpu']:.1f}, VAE {r['vae_cpu']:.1f}, PPO {r['ppo_cpu']:.1f})"
+        print(f"{name:<38} {r['steps_per_s']:>8,.0f} {r['steps_per_s'] / peer['steps_per_s']:>6.2f} "
+              f"{r['steps_per_s'] / random_rate:>8.2f}  main {r['main_cpu']:.1f}{split} + workers "
+              f"{r['workers_cpu']:.1f}; wall s: collect {r['collect_wall']:.1f}"
+              + f", VAE {r['vae_wall']:.1f}, PPO {r['ppo_wall']:.1f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
     bound = peak + cfg.env.n_workers * children

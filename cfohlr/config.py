@@ -24,8 +24,7 @@ LAUNCH_FIELDS: tuple[str, ...] = ("device", "train.checkpoint_every", "train.tor
                                   "env.ray_actors")
 """Config fields ("section.name") that say how a run is launched (where it runs, the processes
 and threads that step and update, how often it saves), not what it learns from: free on
---resume, never a setting in the report. The one list of them (issue 33); env.double_buffer
-is not among them, since it changes the numbers."""
+--resume, never a setting in the report. The one list of them (issue 33)."""
 
 
 @dataclass(frozen=True)
@@ -53,9 +52,6 @@ class EnvConfig:
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
-    double_buffer: bool = False
-    """Act on one half of the envs while the other half steps in its workers (needs n_workers
-    >= 2); off: every env acts, then every env steps (lock-step)."""
     backend: Literal["local", "ray"] = "local"
     """Who collects the meta-episodes: local = this machine's shared-memory sampler (n_workers
     processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the
@@ -718,7 +714,7 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
 
 def _virtual_problems(cfg: Config) -> list[str]:
     """The virtual.* section set on a variant without virtual rewards, or a variant with them on
-    a collector that cannot give them (the ray backend, double buffering)."""
+    a collector that cannot give them (the ray backend)."""
     if cfg.virtual_kind is None:
         changed = [k for k, v in dataclasses.asdict(cfg.virtual).items()
                    if v != getattr(VirtualConfig(), k)]
@@ -740,9 +736,6 @@ def _virtual_problems(cfg: Config) -> list[str]:
     if cfg.env.backend == "ray":
         return [f"env.backend = 'ray': variant {cfg.variant}'s virtual rewards need the local "
                 "collector, which steps every env in this process (--env.backend local)"]
-    if cfg.env.double_buffer:
-        return [f"env.double_buffer = True: variant {cfg.variant}'s virtual rewards are computed "
-                "with every env in one lock-step (--env.no-double-buffer)"]
     return []
 
 
@@ -761,9 +754,6 @@ def _million_problems(cfg: Config) -> list[str]:
     if cfg.env.backend == "ray":
         return ["env.backend = 'ray': million's transformer acts on every env in this process "
                 "(--env.backend local)"]
-    if cfg.env.double_buffer:
-        return ["env.double_buffer = True: million reads every env's step in one lock-step "
-                "(--env.no-double-buffer)"]
     return []
 
 

@@ -38,7 +38,6 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     # Before the ray backend and the two overlap options, every run stepped locally in lock-step:
     ("env", "backend"): "local",
     ("env", "ray_actors"): 0,
-    ("env", "double_buffer"): False,
     ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
     # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
     ("vae", "reduction"): "ours",
@@ -75,6 +74,9 @@ _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
     ("experimental", "vae_input_norm"): {"enabled": False},
     # Deleted by issue 33: no machine measured showed a gain (docs/notebook/README.md).
     ("train", "overlap_vae"): False,
+    # Any value: it ordered the envs' stepping during training (per-row results equal to the
+    # lock-step loop's to ~1e-7), so the weights load and evaluate as trained.
+    ("env", "double_buffer"): ...,
 }
 
 

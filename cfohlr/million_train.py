@@ -1,7 +1,7 @@
 """The million variant's trainer (issue 35): collect meta-episodes with Million's actor, cut
 each env's token stream into the transformer's windows, V-MPO on them -> log -> checkpoint.
 
-It is the Trainer (cfohlr.train) with another learner: the run folder, lock, signals,
+It is a TrainingRun (cfohlr.train_loop) like the PPO Trainer: the run folder, lock, signals,
 progress.csv, checkpoints and --resume are the same; there is no VAE, no PPO and no normaliser
 (Million reads raw observations and never the reward). One iteration:
 
@@ -33,11 +33,13 @@ from cfohlr.models.factory import build_modules
 from cfohlr.rollout import run_batch
 from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
 from cfohlr.tasks.meta_episode import MetaEpisodeStats
-from cfohlr.train import Trainer
+from cfohlr.train_loop import TrainingRun
 
 
-class MillionTrainer(Trainer):
+class MillionTrainer(TrainingRun):
     """Million's agent trained by V-MPO on the benchmark's train tasks (cfg.variant million)."""
+
+    LEARNS_MILLION = True
 
     def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
         cfg = self.cfg
@@ -58,8 +60,7 @@ class MillionTrainer(Trainer):
                                         cfg.env.instances_per_category, cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)  # observation tokens' noise
         self.instruction_rng = np.random.default_rng([cfg.seed, 0x1A1])
-        self.remote = None
-        self.virtual_rng = self.task_probs = None
+        self.remote = None  # Million acts on every env in this process (no ray backend)
 
     # ---------------------------------------------------------------- one iteration
     def iteration(self) -> dict[str, float]:

@@ -200,7 +200,7 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
     noise_generator: draw the policy noise from it (one (B, act_dim) draw per step) instead of
     torch's global RNG, e.g. while another thread trains on the global one.
     reward_fn: replaces the reward the encoder reads (and the hook's AgentStep.reward) after each
-    env step (virtual rewards); the stats keep the env's. Lock-step samplers only.
+    env step (virtual rewards); the stats keep the env's.
     """
     if hasattr(agent, "bind"):  # an agent that acts per batch of tasks (MillionPolicy)
         agent = agent.bind(tuple(tasks), sampler.horizon, sampler.n_roll)
@@ -232,16 +232,6 @@ def run_batch(agent: Any, sampler: Sampler, tasks: Sequence[TaskSpec], instr: Te
         feats[0] = feat.cpu()
     stats = MetaEpisodeStats(B, sampler.n_roll)
     draw = _noise_source(agent, B, deterministic, noise_generator, device)
-    if sampler.n_groups > 1:
-        if reads_steps or repeat > 1:
-            raise ValueError("this agent reads every step in one lock-step: a sampler without "
-                             "double buffering (env.double_buffer off)")
-        if reward_fn is not None:
-            raise ValueError("a reward hook needs every env in one lock-step: a sampler without "
-                             "double buffering (env.double_buffer off)")
-        return _run_grouped(agent, sampler, tuple(tasks), instr, obs_rms, obs, feat, hidden, feats,
-                            stats, deterministic, on_step, task_offset,
-                            B if n_valid is None else n_valid, draw)
     res: StepResult | None = None
     for t in range(T):
         policy_obs = obs_rms.normalize(obs) if obs_rms is not None else obs
@@ -303,64 +293,6 @@ def _noise_source(agent: Any, batch: int, deterministic: bool, generator: torch.
         return torch.randn(batch, width, device=device, generator=generator)
 
     return draw
-
-
-def _run_grouped(agent: Any, sampler: Sampler, tasks: tuple[TaskSpec, ...], instr: Tensor | None,
-                 obs_rms: RunningMeanStd | None, obs: Tensor, feat: Tensor, hidden: Tensor,
-                 feats: Tensor | None, stats: MetaEpisodeStats, deterministic: bool,
-                 on_step: StepHook | None, task_offset: int, n_valid: int,
-                 draw: Callable[[], Tensor | None]) -> BatchResult:
-    """run_batch's loop with double buffering: while one group of envs steps in its workers,
-    the agent acts on (and encodes the transition of) another. Per step, one standard-normal
-    draw of shape (B, act_dim) serves every group, so the policy noise is the lock-step loop's;
-    the networks see a group's rows at a time (per-row results equal to ~1e-7, not bitwise).
-    The hook and the records see whole steps (all B rows) once every group has the step."""
-    device = obs.device
-    T = sampler.n_roll * sampler.horizon
-    rows = [slice(lo, hi) for lo, hi in sampler.group_bounds]
-    g_obs, g_feat, g_hidden = ([x[r] for r in rows] for x in (obs, feat, hidden))
-    g_instr = [None if instr is None else instr[r] for r in rows]
-
-    def act(g: int, eps: Tensor | None) -> tuple[Tensor, ...]:
-        """Act on group g, send its actions; (obs, policy_obs, feat, action, env_action, logp, value)."""
-        policy_obs = obs_rms.normalize(g_obs[g]) if obs_rms is not None else g_obs[g]
-        action, logp, value = agent.act(policy_obs, g_feat[g], g_instr[g],
-                                        deterministic=deterministic,
-                                        noise=None if eps is None else eps[rows[g]])
-        action = action.to(device)
-        env_action = action.clamp(-1.0, 1.0)
-        sampler.step_group_async(g, env_action.cpu().numpy())
-        return g_obs[g], policy_obs, g_feat[g], action, env_action, logp, value
-
-    eps0 = draw()
-    acted = [act(g, eps0) for g in range(len(rows))]
-    for t in range(T):
-        eps = draw() if t + 1 < T else None
-        res_parts, next_feats, was = [], [], acted
-        acted = []
-        for g in range(len(rows)):
-            res = sampler.step_group_wait(g)
-            env_action = was[g][4]
-            next_feat, g_hidden[g] = agent.encoder_step(
-                torch.from_numpy(res.next_obs).to(device), env_action,
-                torch.from_numpy(res.reward).to(device).unsqueeze(-1), g_hidden[g])
-            res_parts.append(res)
-            next_feats.append(next_feat)
-            g_feat[g], g_obs[g] = next_feat, torch.from_numpy(res.obs).to(device)
-            if t + 1 < T:
-                acted.append(act(g, eps))
-        # Every group now steps t + 1 in its workers: record step t meanwhile.
-        res = StepResult.concat(res_parts)
-        stats.add(res)
-        next_feat = torch.cat(next_feats)
-        if feats is not None:
-            feats[t + 1] = next_feat.cpu()
-        if on_step is not None:
-            o, po, f, a, ea, lp, v = (torch.cat([w[i] for w in was]) for i in range(7))
-            on_step(res, AgentStep(t, o, po, f, a, ea, lp, v, next_feat, task_offset, n_valid))
-    # res: the last step, all rows (T >= 1, the sampler checks horizon and n_roll).
-    return BatchResult(tasks, stats, torch.from_numpy(res.next_obs).to(device), torch.cat(g_feat),
-                       torch.cat(g_hidden), feats, instr)
 
 
 @dataclass

@@ -35,7 +35,7 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr import run_lock
 from cfohlr.config import PRESETS, VARIANTS, preset
 from cfohlr.distributed import import_ray, init_ray
-from cfohlr.train import CHECKPOINT_DIR, RunFolderError, check_run_folder
+from cfohlr.run_folder import CHECKPOINT_DIR, RunFolderError, check_run_folder
 
 LOG_FILE = "train.log"
 """A trial's trainer output, in its run folder (a name run folders may hold)."""

@@ -3,10 +3,10 @@
 `Trainer.iteration` is Algorithm 1 of the paper, one named call per step; the acting itself is
 cfohlr.rollout's loop (the one loop every caller shares), with a hook that fills the storage.
 
-A run folder `runs/NAME/` holds the live `progress.csv`, TensorBoard events (`tb/`, when
-tensorboard is installed) and `checkpoint/`, the checkpoint folder that is replaced atomically at
-every save. SIGINT/SIGTERM finish the current iteration, save and exit cleanly; `resume=True`
-continues from the saved checkpoint.
+The run folder (progress.csv, TensorBoard, checkpoint/, its lock) is cfohlr.run_folder's; the
+process around the iterations (budget, signals, divergence check, saves) is
+cfohlr.train_loop's, shared with the million variant's V-MPO learner; `resume=True` continues
+from the saved checkpoint.
 
 A run is reproducible: the same config and seed give bit-identical progress.csv (timing columns
 aside) and weights on one machine, resumed or not (torch's deterministic algorithms are on while
@@ -16,14 +16,8 @@ checkpoint as it was, and holds a lock on its folder so that no second trainer w
 
 from __future__ import annotations
 
-import contextlib
-import csv
-import dataclasses
-import math
 import os
-import signal
 import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,172 +25,28 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr import run_lock
 from cfohlr.algo import virtual
-from cfohlr.algo.belief_diagnostics import GoalReadout, belief_metrics, gate_metrics
+from cfohlr.algo.belief_diagnostics import GoalReadout
 from cfohlr.algo.gae import compute_gae
 from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
-from cfohlr.config import LAUNCH_FIELDS, Config, ConfigError, to_dict, validate
-from cfohlr.experimental import LEVERS, encoder_freeze, oracle
+from cfohlr.config import Config
+from cfohlr.experimental import encoder_freeze, oracle
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
 from cfohlr.models.normalization import RunningMeanStd
 from cfohlr.rollout import run_batch, storage_hook
 from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
 from cfohlr.tasks.goals import task_goals
-from cfohlr.tasks.instructions import ALL_CLASSES
-
-CHECKPOINT_DIR = "checkpoint"
-RUN_FILES = frozenset({"progress.csv", "tb", "train.log", CHECKPOINT_DIR, f".{CHECKPOINT_DIR}.tmp",
-                       f".{CHECKPOINT_DIR}.old", f".{CHECKPOINT_DIR}.lock"})
-"""What a run folder may hold (train.log is the workbench's); a folder with anything else is not
-a run, and a new run refuses it."""
+from cfohlr.train_loop import TrainingRun
+from cfohlr.train_metrics import Collected, progress_row
 
 
-class TrainError(RuntimeError):
-    """A run that cannot start or go on (its folder is in use, training diverged); one line."""
-
-
-class TrainingDiverged(TrainError):
-    """A loss or a weight became NaN or inf; nothing of that iteration was written."""
-
-
-class RunFolderError(ValueError):
-    """--out cannot hold this run: a file, a folder that is not a run, a run that needs --resume
-    or has nothing to resume, a config --resume may not change; one line."""
-
-
-def check_run_folder(out: str | Path, resume: bool) -> None:
-    """Raise RunFolderError when `out` cannot take a run: it names a file; a new run's `out`
-    exists and holds anything a run folder does not (RUN_FILES); a resumed run's does not exist
-    (whether it holds a checkpoint is the trainer's check, under the lock). Writes nothing."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise RunFolderError(f"--out {out} is a file; name a folder for the run")
-    if not out.exists() or resume:
-        if resume and not out.exists():
-            raise RunFolderError(f"nothing to resume in {out}: the folder does not exist; "
-                                 "drop --resume to start a new run")
-        return
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in RUN_FILES)
-    if foreign:
-        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-        raise RunFolderError(f"--out {out} exists and is not a cfohlr run folder (it holds {shown}); "
-                             "choose a new or empty folder")
-
-
-@dataclasses.dataclass
-class Collected:
-    """One iteration's meta-episodes: the tasks (B), the filled storage (T, B, ...), the
-    instruction embeddings (B, D) and the critic's value of the final state (B,)."""
-
-    tasks: list[TaskSpec]
-    storage: MetaEpisodeStorage
-    instr: torch.Tensor
-    last_value: torch.Tensor
-    plan: virtual.VirtualPlan | None = None
-    """sdvt / ldm: which envs got virtual rewards this iteration (None: every env was real)."""
-
-    @property
-    def real(self) -> torch.Tensor:
-        """(B,) bool: the envs whose rewards were the env's."""
-        B = self.storage.rewards.shape[1]
-        if self.plan is None:
-            return torch.ones(B, dtype=torch.bool)
-        return torch.from_numpy(~self.plan.mask)
-
-
-@dataclasses.dataclass
-class TrainState:
-    iteration: int = 0
-    env_steps: int = 0
-    wall_time_s: float = 0.0
-
-
-@contextlib.contextmanager
-def deterministic_algorithms(device: torch.device) -> Iterator[None]:
-    """Torch's deterministic algorithms on, for a run (restored after). Some CPU kernels add in
-    the order their threads finish when several threads run them: index_put_ with accumulate,
-    the backward of the VAE decoder's gather (`u[idx]` in decode_pairs), reduces with atomic adds
-    above 32k elements, so two runs of one seed parted at the first VAE update. Deterministic,
-    it adds serially, as one thread always did; on CPU that costs nothing measurable. On CUDA an
-    op without a deterministic kernel warns instead of failing."""
-    before = (torch.are_deterministic_algorithms_enabled(),
-              torch.is_deterministic_algorithms_warn_only_enabled())
-    torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
-
-
-class Trainer:
-    """Owns the agent, optimisers, sampler and run folder of one training run."""
-
-    def __init__(self, cfg: Config, out: str | Path, resume: bool = False, quiet: bool = False,
-                 benchmark: Benchmark | None = None, sampler: Sampler | None = None):
-        """benchmark and sampler default to the ones cfg.env describes; tests pass small fakes.
-
-        Raises ConfigError (a bad value), RunFolderError (an `out` this run cannot use) or
-        run_lock.RunLockedError (another trainer holds `out`) before it builds anything."""
-        self.cfg = cfg = validate(cfg, None if benchmark is not None else ALL_CLASSES)
-        if cfg.variant == "million" and type(self) is Trainer:
-            raise ConfigError("variant million learns by V-MPO, not PPO: train it with "
-                              "cfohlr.million_train.MillionTrainer (`cfohlr train` picks it)")
-        self.out = Path(out)
-        self.quiet = quiet
-        self.device = torch.device(cfg.device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ConfigError(f"device = {cfg.device!r}: CUDA is not available on this machine "
-                              "(--device cpu)")
-        check_run_folder(self.out, resume)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.lock = run_lock.RunLock(self.out / CHECKPOINT_DIR)
-        stale = self.lock.acquire()
-        try:
-            self._start(resume, benchmark, sampler)
-        except BaseException:
-            self.lock.release()
-            raise
-        if stale is not None and not quiet:
-            print(f"took over the lock of {self.out}: its holder, PID {stale}, is no longer running")
-
-    def _start(self, resume: bool, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
-        """With the lock held: settle the folder (a save killed between its renames is finished
-        first), then build benchmark, sampler, agent and optimisers, and restore on resume."""
-        cfg = self.cfg
-        checkpoint = ckpt_io.recover(self.out / CHECKPOINT_DIR, owner=True)
-        if resume and not checkpoint.exists():
-            raise RunFolderError(f"nothing to resume in {self.out}: it has no checkpoint yet; drop "
-                                 "--resume to start a new run")
-        if not resume and checkpoint.exists():
-            raise RunFolderError(f"{self.out} already holds a checkpoint: pass --resume to continue "
-                                 "it, or choose another --out")
-        if self.device.type == "cuda":
-            # cuBLAS reduces in a fixed order only with a fixed workspace (read at its first call).
-            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-            torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        self._build(benchmark, sampler)
-        self.state = TrainState()
-        # The commit of the code this process runs, read once: HEAD may move while a run goes
-        # on (the modules are those loaded at the start).
-        self.git_commit = ckpt_io.git_commit()
-        self.saved_iteration: int | None = None
-        self.stop_requested = False
-        self.stop_signal: int | None = None
-        self.tb = None
-        try:
-            if resume:
-                self._restore()
-            else:
-                (self.out / "progress.csv").unlink(missing_ok=True)
-        except BaseException:
-            self.sampler.close()
-            raise
+class Trainer(TrainingRun):
+    """Algorithm 1 (PPO with the VAE task encoder) as one training run: the agent, its two
+    optimisers, the sampler, the VAE buffer; cfohlr.train_loop.TrainingRun owns the folder,
+    the loop, the saves and the resume."""
 
     def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
         """Benchmark, sampler, agent, normalisers, optimisers, buffers and RNG streams of a
@@ -270,7 +120,11 @@ class Trainer:
         self.state.iteration += 1
         self.state.env_steps += batch.storage.rewards.numel()
         self.state.wall_time_s += elapsed
-        return self.progress_row(batch, elapsed, t_collect, lr, ppo_metrics, vae_metrics)
+        return progress_row(
+            batch, self.state, self.agent, self.cfg, elapsed=elapsed, t_collect=t_collect, lr=lr,
+            losses={f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics,
+            class_instr=torch.stack([self.instr[c] for c in self.benchmark.train_classes]),
+            goal_readout=self.goal_readout, goal_of=self.goal_of, device=self.device)
 
     @torch.no_grad()
     def collect(self, tasks: list[TaskSpec]) -> Collected:
@@ -384,171 +238,7 @@ class Trainer:
                      else torch.ones(*rows.shape[:-1], 1))
             self.task_probs.update(probs)
 
-    def progress_row(self, batch: Collected, elapsed: float, t_collect: float, lr: float,
-                     ppo_metrics: dict[str, float], vae_metrics: dict[str, float]
-                     ) -> dict[str, float]:
-        """One progress.csv row: budget, speed, success and return per rollout, losses."""
-        s, n_roll, H = batch.storage, self.cfg.env.n_roll, self.cfg.env.horizon
-        T, B = s.rewards.shape
-        # Success and return of the real envs only (NaN when every env was virtual).
-        real = batch.real
-        succ = s.successes[:, real].reshape(n_roll, H, -1).amax(1)  # (n_roll, B'): any step succeeded
-        ret = s.env_rewards[:, real].reshape(n_roll, H, -1).sum(1)
-        row: dict[str, float] = {"iteration": self.state.iteration, "env_steps": self.state.env_steps,
-                                 "wall_time_s": round(self.state.wall_time_s, 2),
-                                 "steps_per_s": T * B / elapsed, "collect_steps_per_s": T * B / t_collect}
-        for r in range(n_roll):
-            row[f"return_r{r + 1}"] = float(ret[r].mean())
-            row[f"success_r{r + 1}"] = float(succ[r].mean())
-        row["success_max"] = float(succ.amax(0).mean())
-        row |= {f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics
-        row["ppo/lr"] = lr
-        row["action_std"] = float(self.agent.action_log_std().detach().exp().mean())
-        with torch.no_grad():
-            gates = self.agent.gate_weights(batch.instr.to(self.device))
-        if gates is not None:
-            row["gate_entropy"] = float(-(gates * gates.clamp_min(1e-12).log()).sum(-1).mean())
-            classes = self.benchmark.train_classes
-            with torch.no_grad():
-                by_class = self.agent.gate_weights(
-                    torch.stack([self.instr[c] for c in classes]).to(self.device)).cpu()
-            row |= gate_metrics(by_class)
-        row |= belief_metrics(s.feats, self.agent.latent_dim, H)
-        if self.goal_readout is not None:
-            if bool(real.any()):  # a virtual env's belief is of the imagined task, not its goal
-                rows = [t for t, r in zip(batch.tasks, real.tolist(), strict=True) if r]
-                self.goal_readout.add(s.feats[min(H, T - 1), real, :self.agent.latent_dim],
-                                      torch.stack([self.goal_of[t.task_id] for t in rows]))
-            row["belief/goal_readout_m"] = self.goal_readout.error_m()
-        if self.cfg.virtual_kind is not None:
-            row |= virtual_metrics(batch)
-        return row
-
-    # ---------------------------------------------------------------- loop, logging, saving
-    def run(self, until: Callable[[Trainer], bool] | None = None) -> Path:
-        """Train to train.total_env_steps (or until SIGINT / SIGTERM: then stop_signal holds it, or
-        until `until(self)` is true, asked after each iteration: a caller's own stopping rule),
-        saving every train.checkpoint_every iterations and at the end; returns the checkpoint
-        folder. Raises TrainingDiverged, without saving, when a loss or weight is not finite."""
-        cfg = self.cfg
-        total = cfg.train.total_env_steps
-        prev_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            with deterministic_algorithms(self.device):
-                self._loop(total, until)
-        finally:
-            self.sampler.close()
-            if self.remote is not None:
-                self.remote.close()
-            for s, h in prev_handlers.items():
-                signal.signal(s, h)
-            self.lock.release()
-        if self.stop_requested and not self.quiet:
-            print(f"stopped by signal after {self.state.env_steps} env steps; resume with --resume")
-        return self.out / CHECKPOINT_DIR
-
-    def _loop(self, total: int, until: Callable[[Trainer], bool] | None) -> None:
-        """Iterations to `total` env steps, a stop signal or `until`: check, log, save."""
-        cfg = self.cfg
-        self._open_tensorboard()
-        bar = None
-        if not self.quiet:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total, initial=min(self.state.env_steps, total), unit="step",
-                       unit_scale=True, dynamic_ncols=True, desc=f"train {cfg.variant}")
-        try:
-            while self.state.env_steps < total and not self.stop_requested:
-                self._record(self.iteration(), bar)
-                if self.state.iteration % cfg.train.checkpoint_every == 0:
-                    self.save()
-                if until is not None and until(self):
-                    break
-            self.save()
-        finally:
-            if bar is not None:
-                bar.close()
-            if self.tb is not None:
-                self.tb.close()
-
-    def _record(self, row: dict[str, float], bar: Any) -> None:
-        """Check a finished iteration's row, append it to progress.csv and TensorBoard, show it."""
-        self._check_finite(row)
-        self._log(row)
-        if bar is not None:
-            n_roll = self.cfg.env.n_roll
-            bar.update(min(row["env_steps"], bar.total) - bar.n)
-            bar.set_postfix(sps=f"{row['steps_per_s']:.0f}",
-                            succ=f"{row['success_r1']:.2f}/{row[f'success_r{n_roll}']:.2f}")
-
-    def _check_finite(self, row: dict[str, float]) -> None:
-        """Raise TrainingDiverged naming the first quantity that is NaN or inf after this iteration:
-        a loss (in update order: VAE, then PPO), another progress value (e.g. action_std, the exp of
-        a huge log-std) but the diagnostics, or a weight. Nothing of the iteration is written yet."""
-        # Diagnostics (belief/*, gate/*, virtual/*) may be NaN by design, e.g. a read-out with
-        # one goal held; so may success and return in an iteration whose every env was virtual.
-        exempt = ("vae/", "ppo/", "belief/", "gate/", "virtual/")
-        if row.get("virtual/frac") == 1.0:
-            exempt += ("success_", "return_")
-        order = ([k for k in row if k.startswith("vae/")] + [k for k in row if k.startswith("ppo/")]
-                 + [k for k in row if not k.startswith(exempt)])
-        bad = next((f"{k} = {row[k]}" for k in order if not math.isfinite(row[k])), None)
-        if bad is None:
-            for prefix, module in (("agent.", self.agent), ("obs_rms.", self.obs_rms),
-                                   ("reward_scaler.", self.reward_scaler)):
-                name = ckpt_io.first_non_finite(dict(module.state_dict()))
-                if name is not None:
-                    bad = f"the weight {prefix}{name}"
-                    break
-        if bad is None:
-            return
-        kept = (f"the checkpoint of iteration {self.saved_iteration} is kept as it was"
-                if self.saved_iteration is not None else "no checkpoint was saved")
-        raise TrainingDiverged(f"training diverged at iteration {self.state.iteration}: {bad} is not "
-                               f"finite; stopped, {kept} (try smaller --ppo.lr / --vae.lr)")
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        if self.stop_requested:  # a second signal: the user insists
-            raise KeyboardInterrupt
-        self.stop_requested = True
-        self.stop_signal = signum
-        if not self.quiet:
-            print(f"\n{signal.Signals(signum).name}: finishing this iteration, then saving ...")
-
-    def _log(self, row: dict[str, float]) -> None:
-        file = self.out / "progress.csv"
-        new = not file.exists()
-        with open(file, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-        if self.tb is not None:
-            for k, v in row.items():
-                if k not in ("iteration", "env_steps"):
-                    self.tb.add_scalar(k, v, row["env_steps"])
-
-    def _open_tensorboard(self) -> None:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            return
-        self.tb = SummaryWriter(str(self.out / "tb"))
-
-    def save(self) -> Path:
-        meta = {**self.sizes, "variant": self.cfg.variant, "benchmark": self.benchmark.name,
-                "seed": self.cfg.seed, "iteration": self.state.iteration,
-                "env_steps": self.state.env_steps, "wall_time_s": round(self.state.wall_time_s, 2),
-                "device": self.cfg.device, "versions": ckpt_io.versions(),
-                "git_commit": self.git_commit,
-                "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
-        path = ckpt_io.save(self.out / CHECKPOINT_DIR, self.cfg, meta | self._learner_meta(),
-                            self.agent, self.obs_rms, self.reward_scaler, self._learner_state(),
-                            copy_in={"progress.csv": self.out / "progress.csv"},
-                            resume_tensors=self._resume_tensors())
-        self.saved_iteration = self.state.iteration
-        return path
-
+    # ---------------------------------------------------------------- what a resume goes on from
     def _learner_meta(self) -> dict[str, Any]:
         """meta.json's entries of this trainer's own RNG streams (JSON)."""
         if self.virtual_rng is None:
@@ -572,36 +262,6 @@ class Trainer:
                 "goals": torch.from_numpy(np.stack([g for _, g in readout.pairs]))}
         return optim
 
-    def _restore(self) -> None:
-        ck = ckpt_io.load(self.out / CHECKPOINT_DIR, device=self.cfg.device, with_optim=True)
-        if to_dict(ck.cfg) != to_dict(self.cfg):
-            changed = _config_diff(ck.cfg, self.cfg)
-            # How the run is launched (LAUNCH_FIELDS) and the order the envs step in change no
-            # part of the method; train.* holds the schedules, which may be extended.
-            free = ("train.", *LAUNCH_FIELDS, "env.double_buffer",
-                    *(f"experimental.{m.NAME}" for m in LEVERS
-                      if getattr(m, "CHANGEABLE_ON_RESUME", False)))
-            if any(not k.startswith(free) for k in changed):
-                raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
-                                     "only train.*, device and schedules may change on resume")
-        self.agent.load_state_dict(ck.agent.state_dict())
-        self.obs_rms.load_state_dict(ck.obs_rms.state_dict())
-        self.reward_scaler.load_state_dict(ck.reward_scaler.state_dict())
-        self._load_learner(ck)
-        self.task_sampler.rng.bit_generator.state = ck.meta["task_sampler_rng"]
-        self.state = TrainState(iteration=int(ck.meta["iteration"]), env_steps=int(ck.meta["env_steps"]),
-                                wall_time_s=float(ck.meta["wall_time_s"]))
-        self.saved_iteration = self.state.iteration
-        # Rows logged after the last save belong to iterations that will be run again.
-        ckpt_progress = self.out / CHECKPOINT_DIR / "progress.csv"
-        if ckpt_progress.exists():
-            (self.out / "progress.csv").write_bytes(ckpt_progress.read_bytes())
-        else:
-            (self.out / "progress.csv").unlink(missing_ok=True)
-        if not self.quiet:
-            print(f"resumed {self.out} at iteration {self.state.iteration}, "
-                  f"{self.state.env_steps} env steps")
-
     def _load_learner(self, ck: ckpt_io.Checkpoint) -> None:
         """Restore what _learner_state, _learner_meta and _resume_tensors saved."""
         if ck.optim_state is not None:
@@ -620,31 +280,6 @@ class Trainer:
             self.vae_buffer.load_state_tensors(ck.resume_tensors)
         if self.virtual_rng is not None and "virtual_rng" in ck.meta:
             self.virtual_rng.bit_generator.state = ck.meta["virtual_rng"]
-
-
-def virtual_metrics(batch: Collected) -> dict[str, float]:
-    """The progress columns of the sdvt / ldm variants: virtual/frac (share of the iteration's
-    envs that were virtual), virtual/p (sdvt: the schedule's probability; ldm: the share of
-    mixture envs), virtual/reward_mean (the mean decoder reward a virtual env got, NaN when
-    none) and virtual/env_reward_mean (the env's own reward on those rows, NaN when none)."""
-    plan, s = batch.plan, batch.storage
-    mask = ~batch.real
-    nan = float("nan")
-    return {"virtual/frac": float(mask.float().mean()),
-            "virtual/p": nan if plan is None else float(plan.probability),
-            "virtual/reward_mean": float(s.rewards[:, mask].mean()) if mask.any() else nan,
-            "virtual/env_reward_mean": float(s.env_rewards[:, mask].mean()) if mask.any() else nan}
-
-
-def _config_diff(a: Config, b: Config) -> list[str]:
-    da, db = to_dict(a), to_dict(b)
-    out = []
-    for key in da:
-        if isinstance(da[key], dict):
-            out += [f"{key}.{k}" for k in da[key] if da[key][k] != db[key].get(k)]
-        elif da[key] != db[key]:
-            out.append(key)
-    return out
 
 
 def train(cfg: Config, out: str | Path, resume: bool = False, quiet: bool = False) -> Path:

@@ -111,7 +111,8 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
         for name in ("action_std_min", "action_std_max", "belief_embed_dim"):
             del data["model"][name]
         del data["experimental"]
-        data["env"] |= {"hide_objects": False, "goal_observable": False}
+        # double_buffer only ordered the stepping: dropped whatever it was.
+        data["env"] |= {"hide_objects": False, "goal_observable": False, "double_buffer": True}
         for name in ("reconstruction", "kl_to", "contrastive_mean", "similarity"):
             del data["vae"][name]
         data["vae"] |= {"norm_obs": False, "task_loss_coef": 2.0}

@@ -27,7 +27,6 @@ class GoalBandit:
     """Stands in for cfohlr.tasks.Sampler (same methods and StepResult)."""
 
     obs_dim, act_dim = 39, 4
-    n_groups = 1  # steps every env at once (no double buffering)
 
     def __init__(self, n_envs: int, horizon: int, n_roll: int):
         self.n_envs, self.horizon, self.n_roll = n_envs, horizon, n_roll

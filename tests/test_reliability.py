@@ -26,8 +26,10 @@ from cfohlr import run_lock
 from cfohlr.cli import main as cli_main
 from cfohlr.config import ConfigError, TrainConfig, config_problems, preset, validate
 from cfohlr.models.factory import build_modules
+from cfohlr.run_folder import RunFolderError, check_run_folder
 from cfohlr.tasks.instructions import ALL_CLASSES
-from cfohlr.train import RunFolderError, Trainer, TrainingDiverged, check_run_folder
+from cfohlr.train import Trainer
+from cfohlr.train_loop import TrainingDiverged
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "cfohlr"]
@@ -405,7 +407,7 @@ def test_info_into_a_closed_pipe_is_quiet(tmp_path):
 def _vae_update_once(deterministic: bool) -> dict[str, torch.Tensor]:
     """The weights after one ml1-sized VAE update on fixed random meta-episodes, on 2 threads."""
     from cfohlr.algo.vae_update import VAEBuffer, vae_update
-    from cfohlr.train import deterministic_algorithms
+    from cfohlr.train_loop import deterministic_algorithms
 
     cfg = preset("ml1")
     cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, updates_per_iter=1,

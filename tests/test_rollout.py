@@ -113,39 +113,6 @@ def test_run_batch_follows_the_trainer_step_semantics(reach):
     torch.testing.assert_close(out.final_feat, feats[-1], atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("deterministic", [True, False])
-def test_double_buffered_loop_matches_the_lock_step_loop(reach, deterministic):
-    """Acting on one group of envs while the other steps: the hook sees whole steps in order,
-    the same draws of policy noise, so the same trajectories as the lock-step loop."""
-    _, agent, obs_rms = _agent("cfohlr")
-    tasks = list(select_tasks(reach, "train"))
-    instr = torch.randn(len(tasks), 8)
-    runs = []
-    for groups in (1, 2):
-        seen: list = []
-
-        def hook(res, step, seen=seen):
-            seen.append((step.t, step.n_valid, res.reward.copy(), step.action.clone(),
-                         step.value.clone(), step.next_feat.clone()))
-
-        torch.manual_seed(3)
-        with Sampler(len(tasks), 2, horizon=10, n_roll=2, n_groups=groups) as sampler:
-            out = run_batch(agent, sampler, tasks, instr, obs_rms, deterministic=deterministic,
-                            record_feats=True, on_step=hook)
-        runs.append((seen, out, torch.get_rng_state()))
-    (a, out_a, rng_a), (b, out_b, rng_b) = runs
-    assert [s[0] for s in b] == list(range(20)) and {s[1] for s in b} == {len(tasks)}
-    assert torch.equal(rng_a, rng_b)  # one (B, act_dim) draw per step in both loops
-    for x, y in zip(a, b):
-        np.testing.assert_allclose(x[2], y[2], atol=1e-5)
-        for i in (3, 4, 5):
-            torch.testing.assert_close(x[i], y[i], atol=1e-5, rtol=1e-5)
-    np.testing.assert_array_equal(out_a.stats.success, out_b.stats.success)
-    torch.testing.assert_close(out_a.feats, out_b.feats, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(out_a.final_hidden, out_b.final_hidden, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(out_a.final_obs, out_b.final_obs, atol=1e-5, rtol=1e-5)
-
-
 def test_latents_are_the_posterior_mean_features(reach):
     _, agent, obs_rms = _agent()
     tasks = select_tasks(reach, "train", goals=3)

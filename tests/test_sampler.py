@@ -152,42 +152,6 @@ def test_same_trajectory_for_same_actions_in_every_layout(mix):
         _assert_same(ref, _trajectory(s, mix, acts))
 
 
-def test_groups_step_apart_and_give_the_lock_step_results(mix):
-    """Double buffering: two groups of workers stepped out of phase (group 1 a step behind,
-    across the rollout boundary) give each env the trajectory of the lock-step sampler."""
-    acts = _actions(len(mix), 10)
-    with Sampler(4, 0, 5, 2, seed=1) as s:
-        ref = _trajectory(s, mix, acts)
-    with Sampler(4, 2, 5, 2, seed=1, n_groups=2) as s:
-        assert s.n_groups == 2 and s.group_bounds == [(0, 2), (2, 4)]
-        _assert_same(ref, _trajectory(s, mix, acts))  # step() drives every group at once
-        s.set_tasks(mix)
-        first = s.reset()
-        got: list[list[StepResult]] = [[], []]
-        s.step_group_async(0, acts[0][:2])
-        with pytest.raises(RuntimeError, match="in flight"):
-            s.step_group_async(0, acts[0][:2])
-        for t in range(10):
-            if t + 1 < 10:
-                got[0].append(s.step_group_wait(0))
-                s.step_group_async(0, acts[t + 1][:2])
-            else:
-                got[0].append(s.step_group_wait(0))
-            s.step_group_async(1, acts[t][2:])
-            got[1].append(s.step_group_wait(1))
-            if t == 3:
-                assert s.t == 4  # group 0 has taken 5 steps, group 1 four
-                with pytest.raises(RuntimeError, match="in flight|different steps"):
-                    s.step(acts[0])
-        whole = [StepResult(first, first, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), -1)]
-        whole += [StepResult.concat([a, b]) for a, b in zip(*got)]
-        _assert_same(ref, whole)
-    with Sampler(4, 0, 5, 2, n_groups=2) as s:
-        assert s.n_groups == 1  # in-process stepping has nothing to overlap
-    with pytest.raises(ValueError, match="n_groups"):
-        Sampler(4, 0, 5, 2, n_groups=0)
-
-
 def test_task_swap_reuses_envs(reach, mix):
     with Sampler(4, 0, 5, 1) as s:
         s.set_tasks(mix)

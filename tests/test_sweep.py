@@ -19,6 +19,7 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr import cli, run_lock
 from cfohlr.config import TrainConfig, preset
 from cfohlr.distributed.collector import INSTALL_HINT
+from cfohlr.run_folder import CHECKPOINT_DIR
 from cfohlr.sweep import (
     SweepError,
     Trial,
@@ -28,7 +29,7 @@ from cfohlr.sweep import (
     trial_env_steps,
     trial_state,
 )
-from cfohlr.train import CHECKPOINT_DIR, Trainer
+from cfohlr.train import Trainer
 
 H = 10
 STEPS_PER_ITER = 4 * 2 * H  # smoke: 4 envs, 2 rollouts of H steps

@@ -16,7 +16,8 @@ from safetensors.torch import load_file
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.config import TrainConfig, preset
-from cfohlr.train import RunFolderError, Trainer
+from cfohlr.run_folder import RunFolderError
+from cfohlr.train import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "cfohlr"]

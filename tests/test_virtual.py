@@ -239,8 +239,6 @@ def test_a_resumed_virtual_run_is_bit_identical(tmp_path, variant):
     ({"variant": "sdvt", "virtual": VirtualConfig(beta=2.0)}, "ldm's setting"),
     ({"variant": "ldm", "virtual": VirtualConfig(schedule="budget")}, "sdvt's setting"),
     ({"variant": "ldm", "env": EnvConfig(benchmark="smoke", n_envs=1, n_workers=0)}, "at least 2"),
-    ({"variant": "ldm", "env": EnvConfig(benchmark="smoke", n_envs=4, n_workers=2,
-                                         double_buffer=True)}, "lock-step"),
     ({"variant": "sdvt", "env": EnvConfig(backend="ray")}, "local collector"),
     ({"variant": "sdvt", "virtual": VirtualConfig(ratio=1.5)}, "virtual.ratio"),
     ({"variant": "ldm", "virtual": VirtualConfig(ratio=0.0)}, "varibad is ldm with none"),

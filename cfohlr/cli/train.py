@@ -40,8 +40,10 @@ def main(argv: list[str]) -> int:
     from cfohlr.config import ConfigError, config_problems, preset
     from cfohlr.config_migration import ConfigFileError, read_config
     from cfohlr.distributed import RolloutWorkerError  # a failed rollout actor: one line
+    from cfohlr.run_folder import CHECKPOINT_DIR, RunFolderError, check_run_folder
     from cfohlr.tasks.instructions import ALL_CLASSES
-    from cfohlr.train import CHECKPOINT_DIR, RunFolderError, Trainer, TrainError, check_run_folder
+    from cfohlr.train import Trainer
+    from cfohlr.train_loop import TrainError
 
     if known.help:
         parser.print_help()
@@ -75,12 +77,6 @@ def main(argv: list[str]) -> int:
         for line in problems:
             print(f"cfohlr train: {line}", file=sys.stderr)
         return 2
-    if cfg.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            return fail(f"device = {cfg.device!r}: CUDA is not available on this machine "
-                        "(--device cpu)", 2)
     out = known.out or f"runs/{known.preset}-{cfg.variant}-s{cfg.seed}"
     trainer = None
     try:

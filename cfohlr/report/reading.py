@@ -32,8 +32,8 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
 
 
 # What a group is (its variant and seed) and how a run was launched, not what it learned from.
-# env.double_buffer stays out too: it orders the envs' stepping (per-row results equal to
-# ~1e-7), and the shipped runs differ in it by machine, not by method.
+# env.double_buffer (removed by issue 33; older config.json files still hold it) stays out too:
+# it ordered the envs' stepping (per-row results equal to ~1e-7), not the method.
 _NOT_A_SETTING = {"variant", "seed", *LAUNCH_FIELDS, "env.double_buffer"}
 # Config sections only some variants read (older config.json files lack them): compared among
 # those variants' checkpoints alone.

@@ -82,15 +82,6 @@ class StepResult:
     rollout_index: int
     """0..n_roll-1: the rollout this step belonged to."""
 
-    @staticmethod
-    def concat(parts: Sequence[StepResult]) -> StepResult:
-        """The results of groups of envs at the same step, stacked in order (rows of all)."""
-        if len({p.rollout_index for p in parts}) != 1:
-            raise ValueError("StepResult.concat: the parts are from different rollouts")
-        return StepResult(*(np.concatenate([getattr(p, f) for p in parts])
-                            for f in ("obs", "next_obs", "reward", "success", "rollout_done",
-                                      "meta_done")), rollout_index=parts[0].rollout_index)
-
 
 # --------------------------------------------------------------------------------------------
 # The envs of one process
@@ -335,11 +326,8 @@ class Sampler:
     n_workers=0 steps all envs in this process; otherwise n_workers processes (at most n_envs)
     each step a contiguous block of envs. goal_observable=True puts the goal into the obs (for
     tests with Meta-World's scripted experts); the default is the benchmarks' goal-hidden envs.
-    step() = step_async() + step_wait(); between the two the caller may compute. n_groups > 1
-    splits the workers into groups (rows group_bounds[g]) that step independently
-    (step_group_async / step_group_wait), so the caller can act on one group while another
-    steps: double buffering (cfohlr.rollout.run_batch does). Use as a context manager or call
-    close().
+    step() = step_async() + step_wait(); between the two the caller may compute. Use as a
+    context manager or call close().
     """
 
     obs_dim: int = OBS_DIM
@@ -355,7 +343,6 @@ class Sampler:
         *,
         goal_observable: bool = False,
         start_method: str = "forkserver",
-        n_groups: int = 1,
     ) -> None:
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
@@ -366,30 +353,20 @@ class Sampler:
                              f"max_path_length), got {horizon}")
         if n_roll < 1:
             raise ValueError(f"n_roll must be >= 1, got {n_roll}")
-        if n_groups < 1:
-            raise ValueError(f"n_groups must be >= 1, got {n_groups}")
         self.n_envs = n_envs
         self.n_workers = min(n_workers, n_envs)
         self.horizon = horizon
         self.n_roll = n_roll
         self.seed = seed
         self.goal_observable = goal_observable
-        # In-process stepping runs inside step_async, so groups there would overlap nothing.
-        self.n_groups = min(n_groups, self.n_workers) if self.n_workers else 1
-        # Env rows [lo, hi) of each worker (one block of all envs in-process), and the groups:
-        # whole worker blocks.
+        # Env rows [lo, hi) of each worker (one block of all envs in-process).
         self._bounds: list[tuple[int, int]] = [
             (int(b[0]), int(b[-1]) + 1)
             for b in np.array_split(np.arange(self.n_envs), max(self.n_workers, 1))]
-        per_group = np.array_split(np.arange(len(self._bounds)), self.n_groups)
-        self._group_workers: list[list[int]] = [[int(w) for w in ws] for ws in per_group]
-        self.group_bounds: list[tuple[int, int]] = [
-            (self._bounds[ws[0]][0], self._bounds[ws[-1]][1]) for ws in self._group_workers]
-        """Env rows [lo, hi) of each group, stepped independently."""
-        # Steps taken by each group in this meta-episode (None: not reset yet), and the rollout
-        # index of a step a group has in flight (step_async without its step_wait yet).
-        self._tg: list[int] | None = None
-        self._pending: dict[int, int] = {}
+        # Steps taken in this meta-episode (None: not reset yet), and the rollout index of the
+        # step in flight (step_async without its step_wait yet; None: none).
+        self._t: int | None = None
+        self._in_flight: int | None = None
         self._tasks: tuple[TaskSpec, ...] | None = None
         self._closed = False
         self._procs: list = []
@@ -407,7 +384,7 @@ class Sampler:
         """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll);
         goal_observable: the experimental oracle (cfohlr.experimental.oracle)."""
         return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
-                   goal_observable=goal_observable, n_groups=2 if env.double_buffer else 1)
+                   goal_observable=goal_observable)
 
     def _start_workers(self, start_method: str) -> None:
         import multiprocessing as mp
@@ -448,8 +425,8 @@ class Sampler:
 
     @property
     def t(self) -> int | None:
-        """Steps taken in the current meta-episode by every group (None before the first reset)."""
-        return None if self._tg is None else min(self._tg)
+        """Steps taken in the current meta-episode (None before the first reset)."""
+        return self._t
 
     @property
     def meta_episode_len(self) -> int:
@@ -479,7 +456,7 @@ class Sampler:
                 self._send(w, _CMD_TASKS + pickle.dumps(mw_tasks[lo:hi]))
             self._collect(_SET_TASKS_TIMEOUT_S)
         self._tasks = tasks
-        self._tg = None
+        self._t = None
 
     def reset(self) -> np.ndarray:
         """Start a meta-episode on the current tasks: (B, obs_dim) float32 first observations."""
@@ -492,7 +469,7 @@ class Sampler:
             for w in range(self.n_workers):
                 self._send(w, _CMD_RESET)
             self._collect(_STEP_TIMEOUT_S)
-        self._tg = [0] * self.n_groups
+        self._t = 0
         return self._buf.obs.copy()
 
     def step(self, actions: np.ndarray) -> StepResult:
@@ -508,75 +485,45 @@ class Sampler:
             raise ValueError(f"actions must have shape ({self.n_envs}, {ACT_DIM}), "
                              f"got {actions.shape}")
         self._check_idle()
-        if self._tg is not None and len(set(self._tg)) > 1:
-            raise RuntimeError(f"the groups are at different steps ({self._tg}); step them with "
-                               "step_group_async until they meet")
-        for g, (lo, hi) in enumerate(self.group_bounds):
-            self.step_group_async(g, actions[lo:hi])
-
-    def step_wait(self) -> StepResult:
-        """Wait for the step started by step_async() and return its StepResult."""
-        self._check_open()
-        if len(self._pending) != self.n_groups:
-            raise RuntimeError("step_wait() without a step_async() before it")
-        if self.n_groups == 1:
-            return self.step_group_wait(0)
-        return StepResult.concat([self.step_group_wait(g) for g in range(self.n_groups)])
-
-    def step_group_async(self, group: int, actions: np.ndarray) -> None:
-        """Step the envs of one group (rows group_bounds[group]) with actions (n_g, act_dim) and
-        return at once; step_group_wait(group) finishes it. Acting on one group while another
-        steps is double buffering; each group goes through the meta-episode at its own pace."""
-        self._check_open()
-        if self._tg is None:
+        if self._t is None:
             raise RuntimeError("Sampler.step() before reset(): call reset() to start a meta-episode")
-        if group in self._pending:
-            raise RuntimeError(f"group {group} has a step in flight: call step_group_wait first")
-        if self._tg[group] >= self.meta_episode_len:
+        if self._t >= self.meta_episode_len:
             raise RuntimeError(f"the meta-episode is over ({self.meta_episode_len} steps); call "
                                "reset() (after set_tasks() to change tasks)")
-        lo, hi = self.group_bounds[group]
-        actions = np.asarray(actions, dtype=np.float32)
-        if actions.shape != (hi - lo, ACT_DIM):
-            raise ValueError(f"actions of group {group} must have shape ({hi - lo}, {ACT_DIM}), "
-                             f"got {actions.shape}")
-        rollout_index = self._tg[group] // self.horizon
-        self._tg[group] += 1
-        t = self._tg[group]
-        reset_after = t % self.horizon == 0 and t < self.meta_episode_len
+        rollout_index = self._t // self.horizon
+        self._t += 1
+        reset_after = self._t % self.horizon == 0 and self._t < self.meta_episode_len
         buf = self._buf
-        np.clip(actions, -1.0, 1.0, out=buf.actions[lo:hi])
+        np.clip(actions, -1.0, 1.0, out=buf.actions)
         if self._block is not None:
             self._block.step(buf.actions, buf.obs, buf.next_obs, buf.reward, buf.success,
                              reset_after)
         else:
             cmd = _CMD_STEP_RESET if reset_after else _CMD_STEP
-            for w in self._group_workers[group]:
+            for w in range(self.n_workers):
                 self._send(w, cmd)
-        self._pending[group] = rollout_index
+        self._in_flight = rollout_index
 
-    def step_group_wait(self, group: int) -> StepResult:
-        """Wait for the step of `group` started by step_group_async(); its StepResult (n_g rows)."""
+    def step_wait(self) -> StepResult:
+        """Wait for the step started by step_async() and return its StepResult."""
         self._check_open()
-        if group not in self._pending:
-            raise RuntimeError(f"step_group_wait({group}) without a step_group_async before it")
+        if self._in_flight is None:
+            raise RuntimeError("step_wait() without a step_async() before it")
         if self._block is None:
-            self._collect(_STEP_TIMEOUT_S, self._group_workers[group])
-        rollout_index = self._pending.pop(group)
-        assert self._tg is not None
-        t = self._tg[group]
-        rollout_end = t % self.horizon == 0
-        meta_end = t == self.meta_episode_len
-        lo, hi = self.group_bounds[group]
+            self._collect(_STEP_TIMEOUT_S)
+        rollout_index, self._in_flight = self._in_flight, None
+        assert self._t is not None
+        rollout_end = self._t % self.horizon == 0
+        meta_end = self._t == self.meta_episode_len
         buf = self._buf
-        next_obs = buf.next_obs[lo:hi].copy()
+        next_obs = buf.next_obs.copy()
         return StepResult(
-            obs=buf.obs[lo:hi].copy() if rollout_end and not meta_end else next_obs.copy(),
+            obs=buf.obs.copy() if rollout_end and not meta_end else next_obs.copy(),
             next_obs=next_obs,
-            reward=buf.reward[lo:hi].copy(),
-            success=buf.success[lo:hi].copy(),
-            rollout_done=np.full(hi - lo, rollout_end),
-            meta_done=np.full(hi - lo, meta_end),
+            reward=buf.reward.copy(),
+            success=buf.success.copy(),
+            rollout_done=np.full(self.n_envs, rollout_end),
+            meta_done=np.full(self.n_envs, meta_end),
             rollout_index=rollout_index,
         )
 
@@ -617,7 +564,7 @@ class Sampler:
 
     def _check_idle(self) -> None:
         self._check_open()
-        if self._pending:
+        if self._in_flight is not None:
             raise RuntimeError("a step is in flight: call step_wait() first")
 
     def _kill_workers(self) -> None:
@@ -648,10 +595,9 @@ class Sampler:
         except OSError:
             self._died(w)
 
-    def _collect(self, timeout: float, workers: Sequence[int] | None = None) -> None:
-        """Wait for the answer of every worker (or of `workers`); raise SamplerError at once if
-        one dies or fails."""
-        ws = range(len(self._conns)) if workers is None else workers
+    def _collect(self, timeout: float) -> None:
+        """Wait for the answer of every worker; raise SamplerError at once if one dies or fails."""
+        ws = range(len(self._conns))
         pending = {w: self._conns[w] for w in ws}
         sentinels = {self._procs[w].sentinel: w for w in ws}
         deadline = time.monotonic() + timeout
