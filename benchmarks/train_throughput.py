@@ -3,7 +3,7 @@ in one run, with the CPU time each part takes (what bounds the rest on a small m
 
     .venv/bin/python benchmarks/train_throughput.py [--iterations 3] [--variants cfohlr varibad]
         [--meta-episodes 5] [--peer-iterations 2] [--device cuda]
-        [--sdvt-ratio 1.0] [--no-peer] [--update-threads 1]
+        [--sdvt-ratio 1.0] [--no-peer] [--update-threads 1] [--before "$SHIPPED_VAE"]
 
 sdvt and ldm (issue 34) go in --variants like the others: sdvt with every timed iteration virtual
 (--sdvt-ratio 1: the cost of SDVT's virtual iterations; its own schedule makes almost none
@@ -26,9 +26,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import math
 import os
 import resource
+import shlex
 import statistics
 import tempfile
 import time
@@ -37,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfohlr.cli.config_args import parse_config
 from cfohlr.config import VirtualConfig, preset
 from cfohlr.million_train import MillionTrainer
 from cfohlr.tasks import Sampler, load_benchmark
@@ -127,8 +130,8 @@ def trainer_rate(cfg, iterations: int) -> dict[str, float]:
                 trainer.iteration()
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         finally:
-            trainer.sampler.close()
-            trainer.lock.release()
+            trainer.close()
+            trainer.folder.release()
     steps = iterations * cfg.steps_per_iter
     per = 1e4 / steps
     return {"steps_per_s": steps / wall, "collect_share": clock.wall["collect"] / wall,
@@ -164,6 +167,9 @@ def main() -> None:
                         help="skip the random-action and CleanRL-style rows (ratios to them blank)")
     parser.add_argument("--update-threads", type=int, default=0,
                         help="train.update_threads (0: all cores; 1 as the budget runs train)")
+    parser.add_argument("--before", default="", metavar="FLAGS",
+                        help="also time each variant with these `cfohlr train` config flags, in the "
+                             "same run (e.g. \"$SHIPPED_VAE\": the VAE settings before issue 32)")
     parser.add_argument("--device", default="cpu",
                         help="the trainer's device (cuda: acting and updates on the GPU)")
     args = parser.parse_args()
@@ -181,12 +187,16 @@ def main() -> None:
               f"{random_rate / peer['steps_per_s']:>6.2f} {1:>8.2f}  workers {random_cpu:.1f}")
         print(f"{'CleanRL-style PPO (one process)':<38} {peer['steps_per_s']:>8,.0f} {1:>6.2f} "
               f"{peer['steps_per_s'] / random_rate:>8.2f}  main {peer['main_cpu']:.1f}")
-    for variant in args.variants:
+    settings = [("", cfg)]
+    if args.before:
+        settings.append((" (--before)", parse_config(cfg, shlex.split(args.before),
+                                                      prog="train_throughput.py --before")))
+    for variant, (label, base) in itertools.product(args.variants, settings):
         virtual = (VirtualConfig(ratio=args.sdvt_ratio, ratio_per_1e8=0.0)
                    if variant == "sdvt" else VirtualConfig())
-        r = trainer_rate(dataclasses.replace(cfg, variant=variant, virtual=virtual),
+        r = trainer_rate(dataclasses.replace(base, variant=variant, virtual=virtual),
                          max(1, args.iterations))
-        name = f"trainer {variant}"
+        name = f"trainer {variant}{label}"
         split = f" (acting {r['collect_cpu']:.1f}, VAE {r['vae_cpu']:.1f}, PPO {r['ppo_cpu']:.1f})"
         print(f"{name:<38} {r['steps_per_s']:>8,.0f} {r['steps_per_s'] / peer['steps_per_s']:>6.2f} "
               f"{r['steps_per_s'] / random_rate:>8.2f}  main {r['main_cpu']:.1f}{split} + workers "
