@@ -28,7 +28,6 @@ import torch
 from cfohlr import checkpoint as ckpt_io
 from cfohlr.algo import vmpo
 from cfohlr.algo.token_windows import TokenRecorder, Windows
-from cfohlr.experimental import oracle
 from cfohlr.models.factory import build_modules
 from cfohlr.rollout import run_batch
 from cfohlr.tasks import Benchmark, Sampler, TaskSampler, TaskSpec, load_benchmark
@@ -44,8 +43,7 @@ class MillionTrainer(TrainingRun):
     def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
         cfg = self.cfg
         self.benchmark = benchmark or load_benchmark(cfg.env)
-        self.sampler = sampler or Sampler.from_config(
-            cfg.env, cfg.seed, goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+        self.sampler = sampler or Sampler.for_run(cfg)
         # One PopArt head per task class; test classes' heads are never trained (their values
         # are not used).
         self.n_components = len(self.benchmark.categories)

@@ -32,7 +32,7 @@ from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import Config
-from cfohlr.experimental import encoder_freeze, oracle
+from cfohlr.experimental import encoder_freeze
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
 from cfohlr.models.normalization import RunningMeanStd
@@ -55,8 +55,7 @@ class Trainer(TrainingRun):
         self.benchmark = benchmark or load_benchmark(cfg.env)
         self.instr, instr_dim = embed_instructions(cfg, self.benchmark.instructions)
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
-        self.sampler = sampler or Sampler.from_config(
-            cfg.env, cfg.seed, goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+        self.sampler = sampler or Sampler.for_run(cfg)
         self.remote = None  # the ray backend's collector, when env.backend = ray
         self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)

@@ -305,3 +305,20 @@ def test_from_config():
         assert not s.goal_observable
     with Sampler.from_config(cfg, seed=0, goal_observable=True) as s:
         assert s.goal_observable
+
+
+def test_for_run_seeds_by_the_run_and_shows_the_goal_only_with_the_oracle():
+    import dataclasses
+
+    from cfohlr.config import preset
+    from cfohlr.experimental import oracle
+
+    cfg = dataclasses.replace(preset("smoke"), seed=5)
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, n_workers=0))
+    with Sampler.for_run(cfg) as s:
+        assert (s.n_envs, s.horizon, s.seed, s.goal_observable) == (
+            cfg.env.n_envs, cfg.env.horizon, 5, False)
+    on = dataclasses.replace(cfg, experimental=dataclasses.replace(
+        cfg.experimental, oracle=oracle.Settings(goal_observable=True)))
+    with Sampler.for_run(on) as s:
+        assert s.goal_observable

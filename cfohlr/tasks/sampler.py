@@ -386,6 +386,15 @@ class Sampler:
         return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
                    goal_observable=goal_observable)
 
+    @classmethod
+    def for_run(cls, cfg: Config) -> Sampler:
+        """The sampler a training run's config implies: cfg.env's layout, seeded by cfg.seed,
+        with goal-observable envs when the experimental oracle is on."""
+        from cfohlr.experimental import oracle
+
+        return cls.from_config(cfg.env, cfg.seed,
+                               goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+
     def _start_workers(self, start_method: str) -> None:
         import multiprocessing as mp
 
