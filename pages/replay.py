@@ -25,34 +25,17 @@ from cfohlr.analysis.replay import (
 )
 from cfohlr.tasks import TaskSelectionError
 from workbench import cached, checkpoints, exports, links, recordings, session
+from workbench import replay_player as rp
 
 # (Comments, not docstrings: Streamlit's magic would print a bare string in a page script.)
-FRAME = "frame"  # the seek slider's key and the URL's ?frame= (a reload reopens the frame)
-SHOWN = "replay-shown"  # cache file of the recording shown (None: the request is not recorded)
-CHART_FRAME = "replay-chart-frame"  # the frame the chart's cursor was drawn at
-SLIDER_N = "replay-slider-n"  # the seek slider's generation (see player)
-PENDING = "replay-pending-frame"  # a link's frame, shown once its recording is
-AUTO = "replay-auto-record"  # a link records what it names without a press of Record
-PLAYBACK = "replay-playback"  # the Play | Pause control's key prefix (see player)
-PLAYBACK_N = "replay-playback-n"  # its generation
-PLAYER_PLAYING = "replay-player-playing"  # whether the page drew the player at its playing rate
-PLAYING_EVERY = 0.5  # s between the player's reruns while playing
-PAUSED_EVERY = 3.0  # ... and while paused or with nothing to play
-PAIR = "replay-pair"  # the toggle: the edited instruction's episode beside the own one's
+# The page's state machine (selection, recording, playback, polling, the URL) is
+# workbench.replay_player; this script draws its widgets.
+state, params = st.session_state, st.query_params
 
 # A link (a latent point, a counterfactual) sets the widgets before they are drawn.
 link = links.take()
 if link is not None:
-    # The task class is set in _choose, where its selector's key (one per split) is known.
-    st.session_state.update({"split": link.split,
-                             "instance": link.instance, "replay-det": link.deterministic,
-                             PAIR: link.side_by_side, PENDING: link.frame, AUTO: True})
-    for key in [k for k in st.session_state if str(k).startswith("replay-horizon-")]:
-        del st.session_state[key]  # the link's episode has the checkpoint's full horizon
-    if link.instruction is None:
-        st.session_state.pop(f"replay-instr-{link.category}", None)
-    else:
-        st.session_state[f"replay-instr-{link.category}"] = link.instruction
+    rp.apply_link(state, link)
 
 st.title("Replay")
 top = st.container()
@@ -73,37 +56,23 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
     classes = cached.task_classes(folder)
     st.caption(f"Checkpoint **{checkpoints.label(folder)}** (change it in the sidebar)")
     c1, c2, c3 = st.columns([1, 3, 1])
-    # Split, task and instance are read from the URL at the session's first draw and written
-    # back at every run, defaults included: the URL always names the task shown (a default left
-    # out depended on the split, so a reload could open another class than the one shown).
-    session.from_url("split", "split")
-    session.from_url("instance", "instance", int)
-    splits = [s for s in ("test", "train") if classes[s]]
-    session.keep_valid("split", splits)
-    split = c1.radio("Split", splits, key="split", horizontal=True)
-    names = list(classes[split])
-    task_key = session.options_key("replay-task", names)
-    if link is not None:
-        st.session_state[task_key] = link.category
-    session.from_url(task_key, "task")
-    session.keep_valid(task_key, names)
-    category = c2.selectbox("Task class", names, key=task_key)
-    n_inst, own = classes[split][category]
-    session.keep_in_range("instance", 0, n_inst - 1)
-    instance = c3.number_input("Instance", 0, n_inst - 1, key="instance")
-    for param, value in (("split", split), ("task", category),
-                         ("instance", str(int(instance)))):
-        session.to_url(param, value)
+    sel = rp.select(state, params, classes, lambda names: session.options_key(rp.TASK_KEY, names),
+                    None if link is None else link.category)
+    split = c1.radio("Split", sel.splits, key=rp.SPLIT, horizontal=True)
+    category = c2.selectbox("Task class", sel.names, key=sel.task_key)
+    instance = c3.number_input("Instance", 0, sel.n_instances - 1, key=rp.INSTANCE)
+    rp.write_url(params, rp.selection_url(split, category, instance))
+    own = sel.instruction
     c1, c2, c3 = st.columns([4, 1, 1])
-    text = c1.text_input("Instruction", value=own, key=f"replay-instr-{category}",
+    text = c1.text_input("Instruction", value=own, key=f"{rp.INSTRUCTION}{category}",
                          disabled=not ck.cfg.use_language,
                          help=None if ck.cfg.use_language else "this variant ignores instructions")
     H = ck.cfg.env.horizon
     horizon = c2.number_input("Steps per rollout", min(10, H), H, H, step=10,
-                              key=f"replay-horizon-{H}")
-    deterministic = c3.toggle("Mean action", True, key="replay-det")
+                              key=f"{rp.HORIZON}{H}")
+    deterministic = c3.toggle("Mean action", True, key=rp.DETERMINISTIC)
     edited = ck.cfg.use_language and " ".join(text.split()) != " ".join(own.split())
-    pair = c1.toggle("Side by side with the own instruction", key=PAIR, disabled=not edited,
+    pair = c1.toggle("Side by side with the own instruction", key=rp.PAIR, disabled=not edited,
                      help="Record the episode under the edited instruction and under the task's "
                           "own, and play both in one scene (the edited one offset along x)")
     task = f"{split}:{category}/{int(instance)}"
@@ -114,24 +83,23 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
     try:
         files = [recordings.cache_file(ck, r) for r in requests]
         recs = [cached.recording(f) for f in files]
-        missing = any(r is None for r in recs)
-        auto = missing and st.session_state.pop(AUTO, False)  # recorded below, in this run
-        pressed = st.button("Record" if missing and not auto else "Record again",
-                            type="primary" if missing and not auto else "secondary",
+        done = [r is not None for r in recs]
+        button = rp.record_button(state, done)
+        pressed = st.button(button.label, type=button.type,
                             help="Runs the meta-episode headlessly (cached on disk)"
                                  + ("; both instructions" if len(requests) > 1 else ""))
         busy = st.container()  # always here, so the layout does not move when it fills
-        if pressed or auto:
-            for r, f, rec in zip(requests, files, recs):
-                if rec is not None and not pressed:
-                    continue  # a link records only what is missing
-                f.unlink(missing_ok=True)
-                with busy, session.progress_box(f"Recording {r.task}"
-                                                + (f" with: {r.instruction}" if r.instruction
-                                                   else "")) as progress:
-                    recordings.record(ck, r, progress)
+        todo = button.to_record(done, pressed)
+        for i in todo:
+            r = requests[i]
+            files[i].unlink(missing_ok=True)
+            with busy, session.progress_box(f"Recording {r.task}"
+                                            + (f" with: {r.instruction}" if r.instruction
+                                               else "")) as progress:
+                recordings.record(ck, r, progress)
+        if todo:
             recs = [cached.recording(f) for f in files]
-        st.session_state.pop(AUTO, None)
+        rp.record_done(state)
     except TaskSelectionError as e:
         st.error(str(e))
         return [], [], []
@@ -144,21 +112,8 @@ rec = recs[0] if recs and all(r is not None for r in recs) else None
 other = recs[1] if rec is not None and len(recs) > 1 else None
 
 scene = session.replay_scene()
-if rec is None:
-    scene.unload()
-    st.session_state[SHOWN] = None
-else:
-    first = st.session_state.get(SHOWN, "unset") == "unset"
-    key = "|".join(str(f) for f in files)
-    pending = st.session_state.pop(PENDING, None)
-    if scene.load(rec, key=key, other=other):
-        # A new recording starts at frame 0; the session's first one at the URL's frame.
-        wanted = st.query_params.get(FRAME, "0") if first else "0"
-        scene.seek(int(wanted) if wanted.isdigit() else 0)
-    if pending is not None:  # a link's frame, also when its recording was shown already
-        scene.pause()
-        scene.seek(int(pending))
-    st.session_state[SHOWN] = key
+playback = rp.Player(state, params, scene)
+playback.show(None if rec is None else "|".join(str(f) for f in files), rec, other)
 
 with view:
     if rec is None:
@@ -182,69 +137,32 @@ with view:
                       "along +x on the right." if other is not None else "."))
 
 
-def _seek(key: str) -> None:
-    # The browser also sends the sliders it showed before (until it drops them): only the
-    # current one is the user's.
-    if key != f"{FRAME}-{st.session_state.get(SLIDER_N, 0)}":
-        return
-    scene.pause()
-    scene.seek(int(st.session_state[key]))
-
-
-def _playback(key: str) -> None:
-    # One stateful control, not two buttons: a button's click is a one-run trigger, and one
-    # that arrived while the 0.5 s fragment was rerunning could be lost, so Pause sometimes did
-    # not hold. A value the browser keeps is sent again with the next rerun. As for the seek
-    # slider, only the current widget is the user's.
-    if key != f"{PLAYBACK}-{st.session_state.get(PLAYBACK_N, 0)}":
-        return
-    scene.play() if st.session_state[key] == "Play" else scene.pause()
-
-
-def _speed() -> None:
-    scene.set_speed(float(st.session_state["replay-speed"]))
-
-
 def player() -> None:
     """Play/pause, speed, a seek slider that follows playback, and where playback is. Light on
-    purpose (no chart): it reruns every PLAYING_EVERY s while playing, and a click waits for
+    purpose (no chart): it reruns every rp.PLAYING_EVERY s while playing, and a click waits for
     the rerun in progress."""
-    if scene.playing != st.session_state.get(PLAYER_PLAYING):
-        # Its rate is set when the page draws it: from paused to playing and back, the page.
+    if playback.rate_changed():
         st.rerun(scope="app")
-    if st.session_state.get(SHOWN) is None or scene.n_frames == 0:
+    controls = playback.controls()
+    if controls is None:
         st.caption("The player appears once this meta-episode is recorded.")
         return
-    last = scene.n_frames - 1
+    last = controls.last
     c1, c3 = st.columns([2, 1.5], vertical_alignment="bottom")
-    # Drawn anew (a new key) when playback changed without the user (it reached the end, a
-    # seek paused it, the viser panel's button), so the control shows what the scene does.
-    state = "Play" if scene.playing else "Pause"
-    n = st.session_state.get(PLAYBACK_N, 0)
-    if st.session_state.get(f"{PLAYBACK}-{n}", state) != state:
-        n = st.session_state[PLAYBACK_N] = n + 1
-    key = f"{PLAYBACK}-{n}"
-    c1.segmented_control("Playback", ["Play", "Pause"], default=state, required=True, key=key,
-                         on_change=_playback, args=(key,), width="stretch",
+    # Both keys name a generation: a widget is drawn anew when the scene moved without it.
+    c1.segmented_control("Playback", [rp.PLAY, rp.PAUSE], default=controls.playback,
+                         required=True, key=controls.playback_key, on_change=playback.on_playback,
+                         args=(controls.playback_key,), width="stretch",
                          help="Play or pause the meta-episode in the 3-D scene")
     # value= always (not only the first time, through st.session_state): a slider the browser
     # draws anew starts at the value given, and without one at its minimum, which it then sent
     # back as the user's choice.
-    c3.slider("Speed", 0.25, 4.0, value=float(scene.speed), step=0.25, key="replay-speed",
-              on_change=_speed)
-    # The slider follows playback as a new widget (a new key) at each frame it shows: a value
-    # written into one widget raced with the browser, which could send the value it had before
-    # (it had not drawn the write yet), and that read as a seek and stopped playback. A new
-    # widget starts at the frame given, and _seek ignores the ones shown before.
-    n = st.session_state.get(SLIDER_N, 0)
-    if scene.frame != st.session_state.get(f"{FRAME}-{n}", scene.frame):
-        n = st.session_state[SLIDER_N] = n + 1
-    key = f"{FRAME}-{n}"
-    st.slider("Frame", 0, max(1, last), value=min(scene.frame, last), key=key,
-              on_change=_seek, args=(key,),
+    c3.slider("Speed", 0.25, 4.0, value=float(scene.speed), step=0.25, key=rp.SPEED,
+              on_change=playback.on_speed)
+    st.slider("Frame", 0, max(1, last), value=controls.frame, key=controls.slider_key,
+              on_change=playback.on_seek, args=(controls.slider_key,),
               help="Seek (pauses playback); follows playback while playing")
-    session.to_url(FRAME, str(scene.frame) if scene.frame else None)
-    r = scene.readout()
+    r = scene.readout(controls.frame)  # the slider's frame, which ?frame= will name
     if r:
         m = st.columns(5)
         m[0].metric("Frame", r["frame"], help=f"of 0..{last}; "
@@ -261,9 +179,8 @@ def player() -> None:
                        + ")")
     n = scene.n_clients()
     st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
-    # The chart is drawn by the full page (not here, every 0.5 s): when playback has stopped
-    # somewhere else than its cursor, redraw the page once so the cursor moves there.
-    if not scene.playing and st.session_state.get(CHART_FRAME) != scene.frame:
+    playback.shown(controls)
+    if playback.chart_behind():
         st.rerun(scope="app")
 
 
@@ -297,12 +214,10 @@ def _video(folder: Path) -> None:
 
 
 with left:
-    # Set before the player runs: in this full run it must not ask for another one.
-    cursor = st.session_state[CHART_FRAME] = scene.frame
-    # Paused, the player polls slowly: a paused tab cost the server about 0.4 of a core at
-    # 2 reruns a second. It still follows the viser panel's Play and the viewers connected.
-    st.session_state[PLAYER_PLAYING] = scene.playing
-    st.fragment(player, run_every=PLAYING_EVERY if scene.playing else PAUSED_EVERY)()
+    # Set before the player runs: in this full run it must not ask for another one. Paused, it
+    # still polls (slowly), to follow the viser panel's Play and the viewers connected.
+    cursor, poll_every = playback.page_run()
+    st.fragment(player, run_every=poll_every)()
     if rec is not None:
         gates_fig = cached.gate_figure(files)
         if gates_fig is None:

@@ -26,14 +26,13 @@ from typing import Any
 import numpy as np
 
 from cfohlr.analysis.replay import Recording, mesh_of
+from workbench.replay_player import BASE_FPS, Clock
 
 HOST_ENV = "CFOHLR_VISER_HOST"
 PORT_ENV = "CFOHLR_VISER_PORT"
 URL_ENV = "CFOHLR_VISER_URL"
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8502
-BASE_FPS = 30.0
-"""Frames per second at speed 1."""
 _VISUAL_GROUPS = 2
 """Geom groups 0..2 are drawn; Meta-World puts collision-only geoms in 3 and up."""
 _OPEN: weakref.WeakSet[ReplayScene] = weakref.WeakSet()
@@ -115,9 +114,8 @@ class ReplayScene:
         self._lock = threading.RLock()
         self.recording: Recording | None = None
         self.key: str | None = None
-        self.frame = 0
-        self.playing = False
-        self.speed = 1.0
+        self.clock = Clock()
+        """Where playback is (its frame, playing, speed); _play_loop moves it on."""
         self.other: Recording | None = None
         """The counterfactual drawn beside the recording, if any."""
         self._layers: list[_Layer] = []
@@ -142,7 +140,19 @@ class ReplayScene:
 
     @property
     def n_frames(self) -> int:
-        return 0 if self.recording is None else self.recording.n_frames
+        return self.clock.n_frames
+
+    @property
+    def frame(self) -> int:
+        return self.clock.frame
+
+    @property
+    def playing(self) -> bool:
+        return self.clock.playing
+
+    @property
+    def speed(self) -> float:
+        return self.clock.speed
 
     def n_clients(self) -> int:
         """Browsers connected to the scene."""
@@ -159,7 +169,7 @@ class ReplayScene:
         with self._lock:
             if key == self.key:
                 return False
-            self.playing = False
+            self.clock.reset(rec.n_frames)
             self._clear()
             self.recording, self.other, self.key = rec, other, key
             self._layers = [self._build_layer(rec, "/a", np.zeros(3))]
@@ -180,7 +190,6 @@ class ReplayScene:
             self._nodes.append(self._readout)
             self._aim()
             self._build_gui(rec)
-            self.frame = 0
             self._apply(0)
             return True
 
@@ -189,44 +198,39 @@ class ReplayScene:
         with self._lock:
             if self.key is None:
                 return
-            self.playing = False
+            self.clock.reset(0)
             self._clear()
-            self.recording, self.other, self.key, self.frame = None, None, None, 0
+            self.recording, self.other, self.key = None, None, None
             self._placeholder()
 
     def seek(self, frame: int) -> None:
         with self._lock:
-            if self.recording is None:
-                return
-            self.frame = int(np.clip(frame, 0, self.n_frames - 1))
-            self._apply(self.frame)
+            if self.clock.seek(frame):
+                self._apply(self.frame)
 
     def play(self) -> None:
         with self._lock:
-            if self.recording is None:
-                return
-            if self.frame >= self.n_frames - 1:
-                self.frame = 0
-            self.playing = True
-            self._sync_gui()
+            if self.clock.play():
+                self._sync_gui()
 
     def pause(self) -> None:
         with self._lock:
-            self.playing = False
+            self.clock.pause()
             self._sync_gui()
 
     def set_speed(self, speed: float) -> None:
         with self._lock:
-            self.speed = float(np.clip(speed, 0.05, 20.0))
+            self.clock.set_speed(speed)
             self._sync_gui()
 
-    def readout(self) -> dict[str, Any]:
-        """Where playback is: frame, rollout, step, reward, success, z (and under "other" the
-        counterfactual's reward, success and z at that frame)."""
+    def readout(self, frame: int | None = None) -> dict[str, Any]:
+        """What the recording holds at `frame` (None: where playback is): frame, rollout, step,
+        reward, success, z (and under "other" the counterfactual's reward, success and z at
+        that frame)."""
         rec = self.recording
         if rec is None:
             return {}
-        f = self.frame
+        f = self.frame if frame is None else min(max(frame, 0), rec.n_frames - 1)
         out = {"frame": f, "rollout": int(rec.rollout[f]) + 1, "step": int(rec.step[f]),
                "reward": float(rec.reward[f]), "success": float(rec.success[f]),
                "z": rec.z[f].tolist()}
@@ -340,7 +344,7 @@ class ReplayScene:
         @self._gui["frame"].on_update
         def _(event: Any) -> None:
             if event.client is not None and not self._updating_gui:
-                self.playing = False
+                self.clock.pause()
                 self.seek(int(self._gui["frame"].value))
 
         @self._gui["speed"].on_update
@@ -392,26 +396,14 @@ class ReplayScene:
 
     def _play_loop(self) -> None:
         last = time.perf_counter()
-        carry = 0.0
         while not self._stop.is_set():
             time.sleep(1.0 / BASE_FPS)
             with self._lock:
                 now = time.perf_counter()
                 # Clamped: a long wait for the lock (a scene being built) is no reason to jump.
                 dt, last = min(now - last, 0.2), now
-                if not self.playing or self.recording is None:
-                    carry = 0.0
-                    continue
-                carry += dt * BASE_FPS * self.speed
-                step, carry = int(carry), carry - int(carry)
-                if step == 0:
-                    continue
-                nxt = self.frame + step
-                if nxt >= self.n_frames:
-                    nxt = self.n_frames - 1
-                    self.playing = False
-                self.frame = nxt
-                self._apply(nxt)
+                if self.clock.tick(dt):
+                    self._apply(self.frame)
 
 
 @dataclass
