@@ -54,6 +54,8 @@ class Trainer(TrainingRun):
         cfg = self.cfg
         self.benchmark = benchmark or load_benchmark(cfg.env)
         self.instr, instr_dim = embed_instructions(cfg, self.benchmark.instructions)
+        # (C, D): the train classes' instructions, for the gate-per-class columns of each row.
+        self.class_instr = torch.stack([self.instr[c] for c in self.benchmark.train_classes])
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
         self.sampler = sampler or Sampler.for_run(cfg)
         self.remote = None  # the ray backend's collector, when env.backend = ray
@@ -122,7 +124,7 @@ class Trainer(TrainingRun):
         return progress_row(
             batch, self.state, self.agent, self.cfg, elapsed=elapsed, t_collect=t_collect, lr=lr,
             losses={f"ppo/{k}": v for k, v in ppo_metrics.items()} | vae_metrics,
-            class_instr=torch.stack([self.instr[c] for c in self.benchmark.train_classes]),
+            class_instr=self.class_instr,
             goal_readout=self.goal_readout, goal_of=self.goal_of, device=self.device)
 
     @torch.no_grad()

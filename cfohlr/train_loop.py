@@ -15,6 +15,7 @@ it trains).
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 import math
@@ -68,7 +69,7 @@ def deterministic_algorithms(device: torch.device) -> Iterator[None]:
         torch.use_deterministic_algorithms(before[0], warn_only=before[1])
 
 
-class TrainingRun:
+class TrainingRun(abc.ABC):
     """One run in its folder: the config, device, state, lock and checkpoints. Subclasses build
     their learner (`_build`: benchmark, sampler, agent, obs_rms, reward_scaler, task_sampler,
     sizes, remote) and step it (`iteration`: one progress row), and name what a resume needs
@@ -89,13 +90,13 @@ class TrainingRun:
                 "variant million learns by V-MPO: train it with cfohlr.million_train.MillionTrainer"
                 if cfg.variant == "million" else f"variant {cfg.variant} learns by PPO: train it "
                 "with cfohlr.train.Trainer (`cfohlr train` picks the trainer)")
-        self.out = Path(out)
         self.quiet = quiet
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"device = {cfg.device!r}: CUDA is not available on this machine "
                               "(--device cpu)")
         self.folder = RunFolder(out, resume)
+        self.out = self.folder.path
         self.lock = self.folder.lock
         try:
             self._start(benchmark, sampler)
@@ -132,11 +133,13 @@ class TrainingRun:
             raise
 
     # ---------------------------------------------------------------- what a learner says
+    @abc.abstractmethod
     def _build(self, benchmark: Benchmark | None, sampler: Sampler | None) -> None:
-        raise NotImplementedError
+        """Benchmark, sampler, agent, normalisers, optimisers and RNG streams of a fresh run."""
 
+    @abc.abstractmethod
     def iteration(self) -> dict[str, float]:
-        raise NotImplementedError
+        """Collect, learn, advance self.state; the iteration's progress row."""
 
     def _learner_meta(self) -> dict[str, Any]:
         """meta.json's entries of the learner's own RNG streams (JSON)."""
@@ -150,6 +153,7 @@ class TrainingRun:
         """Tensors a resume needs beyond the weights (e.g. the VAE buffer)."""
         return {}
 
+    @abc.abstractmethod
     def _load_learner(self, ck: ckpt_io.Checkpoint) -> None:
         """Restore what _learner_state, _learner_meta and _resume_tensors saved."""
 
