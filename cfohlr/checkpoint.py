@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cfohlr import experimental
 from cfohlr.config import Config, to_dict
 from cfohlr.config_migration import ConfigFileError, read_config, read_json_object
-from cfohlr.experimental import LEVERS
 from cfohlr.run_lock import lock_holder
 
 if TYPE_CHECKING:
@@ -286,7 +286,7 @@ def _read_json(file: Path) -> dict[str, Any]:
 def _upgrade_tensor_names(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Tensor names of older checkpoints in today's layout (the levers' LEGACY_TENSORS: exact
     names, or prefixes ending in '.')."""
-    renames = {old: new for lever in LEVERS for old, new in getattr(lever, "LEGACY_TENSORS", {}).items()}
+    renames = experimental.legacy_tensors()
     if not renames:
         return tensors
     out = {}

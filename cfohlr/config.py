@@ -11,7 +11,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_type_hints
 
-from cfohlr.experimental import ExperimentalConfig, oracle
+from cfohlr import experimental
+from cfohlr.experimental import ExperimentalConfig
 
 BenchmarkName = Literal["smoke", "ml1", "ml10", "ml45"]
 VariantName = Literal["cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "sdvt", "ldm", "million"]
@@ -361,7 +362,7 @@ class Config:
         """The agent is given the hidden goal: the experimental oracle, or million with the goal
         in its instruction (Million's setting). Such runs are labelled and never ranked with
         goal-hidden ones."""
-        return (oracle.goal_observable(self.experimental.oracle)
+        return (experimental.goal_observable(self.experimental)
                 or (self.variant == "million" and self.million.goal_in_instruction))
 
     @property
@@ -569,8 +570,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "virtual.ratio_per_1e8": (0, None, False),
     "virtual.beta": (0, None, True),
     "million.action_repeat": (1, None, False),
-    "experimental.task_decoder.coef": (0, None, False),
-    "experimental.encoder_freeze.at_env_steps": (0, None, False),
+    **experimental.ranges(),
 }
 
 

@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
-from cfohlr import run_lock
+from cfohlr import experimental, run_lock
 from cfohlr.config import LAUNCH_FIELDS, Config, to_dict
-from cfohlr.experimental import LEVERS
 
 CHECKPOINT_DIR = "checkpoint"
 RUN_FILES = frozenset({"progress.csv", "tb", "train.log", CHECKPOINT_DIR, f".{CHECKPOINT_DIR}.tmp",
@@ -65,8 +64,7 @@ def resume_changes(saved: Config, cfg: Config) -> list[str]:
             changed += [f"{key}.{k}" for k in da[key] if da[key][k] != db[key].get(k)]
         elif da[key] != db[key]:
             changed.append(key)
-    free = ("train.", *LAUNCH_FIELDS,
-            *(f"experimental.{m.NAME}" for m in LEVERS if getattr(m, "CHANGEABLE_ON_RESUME", False)))
+    free = ("train.", *LAUNCH_FIELDS, *experimental.changeable_on_resume())
     if any(not k.startswith(free) for k in changed):
         raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
                              "only train.*, device and schedules may change on resume")

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from cfohlr import checkpoint as ckpt_io
+from cfohlr import experimental
 from cfohlr.algo import virtual
 from cfohlr.algo.belief_diagnostics import GoalReadout
 from cfohlr.algo.gae import compute_gae
@@ -32,7 +33,6 @@ from cfohlr.algo.ppo import PPOBatch, ppo_update
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.algo.vae_update import VAEBuffer, vae_update
 from cfohlr.config import Config
-from cfohlr.experimental import encoder_freeze
 from cfohlr.language import embed_instructions
 from cfohlr.models.factory import build_modules
 from cfohlr.models.normalization import RunningMeanStd
@@ -67,11 +67,12 @@ class Trainer(TrainingRun):
         one_class = (len(self.benchmark.train_classes) == 1
                      and all(t.task is not None for t in tasks))
         self.goal_of: dict[str, torch.Tensor] = {}
-        if self.agent.task_decoder is not None or one_class:
+        self.goals_in_vae = experimental.wants_goals(cfg.experimental)
+        if self.goals_in_vae or one_class:
             goals = torch.from_numpy(task_goals(tasks))
             self.goal_of = {t.task_id: g for t, g in zip(tasks, goals, strict=True)}
-            if self.agent.task_decoder is not None:
-                self.agent.task_decoder.set_goal_stats(goals)
+            if self.goals_in_vae:
+                experimental.fit_goals(self.agent, goals)
         self.goal_readout = GoalReadout() if one_class else None
         if cfg.env.backend == "ray":
             from cfohlr.distributed import open_collector  # the optional extra, imported on use
@@ -106,7 +107,7 @@ class Trainer(TrainingRun):
         torch.set_num_threads(self.cfg.train.torch_threads)
         batch = self.collect(tasks)
         t_collect = time.perf_counter() - t0
-        encoder_frozen = encoder_freeze.frozen(self.cfg.experimental.encoder_freeze,
+        encoder_frozen = experimental.encoder_frozen(self.cfg.experimental,
                                                self.state.env_steps)
         # Updates run while the env workers idle, so they may use every core.
         torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
@@ -176,7 +177,7 @@ class Trainer(TrainingRun):
             category = torch.tensor([t.category_index for t in tasks])
             task_id = torch.tensor([t.category_index * 1000 + t.instance for t in tasks])
             task_goal = (torch.stack([self.goal_of[t.task_id] for t in tasks])
-                         if self.agent.task_decoder is not None else None)
+                         if self.goals_in_vae else None)
             s = batch.storage
             self.vae_buffer.add(s.prev_obs[:, real], s.env_actions[:, real], s.env_rewards[:, real],
                                 s.next_obs[:, real], s.rollout_done[:, real], category, task_id,

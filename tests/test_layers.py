@@ -29,3 +29,49 @@ def test_a_broken_contract_fails(tmp_path):
     proc = lint_imports(str(config))
     assert proc.returncode != 0 and "upside down BROKEN" in proc.stdout
     assert "cfohlr.cli" in proc.stdout and "cfohlr.config" in proc.stdout
+
+
+def lever_mentions(source: str, names: set[str]) -> list[str]:
+    """Where code names a lever module: `from cfohlr.experimental import NAME`,
+    `import cfohlr.experimental.NAME`, or an attribute `.NAME` (cfg.experimental.NAME,
+    agent.NAME, experimental.NAME); docstrings and comments do not count."""
+    import ast
+
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("cfohlr.experimental"):
+            found += [f"line {node.lineno}: import {a.name}" for a in node.names if a.name in names]
+            if node.module.split(".")[-1] in names:
+                found.append(f"line {node.lineno}: from {node.module}")
+        elif isinstance(node, ast.Import):
+            found += [f"line {node.lineno}: import {a.name}" for a in node.names
+                      if a.name.startswith("cfohlr.experimental.")]
+        elif isinstance(node, ast.Attribute) and node.attr in names:
+            found.append(f"line {node.lineno}: .{node.attr}")
+    return found
+
+
+def test_levers_are_reached_through_the_registry_only():
+    """Issue 33: adding or graduating a lever touches its own module and the registry line
+    (cfohlr.experimental.LEVERS), so no code of cfohlr, workbench or pages outside
+    cfohlr/experimental/ names a lever module."""
+    from cfohlr.experimental import LEVERS
+
+    names = {m.NAME for m in LEVERS}
+    offenders = {}
+    for path in sorted([*(ROOT / "cfohlr").rglob("*.py"), *(ROOT / "workbench").rglob("*.py"),
+                        *(ROOT / "pages").rglob("*.py")]):
+        if (ROOT / "cfohlr" / "experimental") in path.parents:
+            continue
+        if found := lever_mentions(path.read_text(), names):
+            offenders[str(path.relative_to(ROOT))] = found
+    assert not offenders, offenders
+
+
+def test_the_lever_check_sees_a_lever_named():
+    names = {"task_decoder", "oracle"}
+    assert lever_mentions("from cfohlr.experimental import task_decoder\n", names)
+    assert lever_mentions("x = cfg.experimental.oracle.goal_observable\n", names)
+    assert lever_mentions("agent.task_decoder.loss(z)\n", names)
+    assert not lever_mentions('"""the task_decoder lever"""\nfrom cfohlr import experimental\n'
+                              "experimental.vae_loss(a, b, c, d)\n", names)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from cfohlr import experimental
 from cfohlr.config import Config
 from cfohlr.models.agent import Agent
 from cfohlr.models.contrastive import holistic_contrastive_loss, local_contrastive_loss
@@ -144,12 +145,10 @@ def vae_loss(agent: Agent, batch: VAEBatch, cfg: Config) -> tuple[Tensor, dict[s
         dispersion = dispersion_loss(z_reward, hs[t_idx])
         loss = loss + SDVT_OCCUPANCY_COEF * occupancy + SDVT_DISPERSION_COEF * dispersion
         metrics |= {"occupancy": occupancy, "dispersion": dispersion}
-    if agent.task_decoder is not None:
-        if batch.task_goal is None:
-            raise ValueError("the agent has a task decoder: the VAE batch needs task_goal (B, 3)")
-        task_loss, task_metrics = agent.task_decoder.loss(z, batch.task_goal)
-        loss = loss + cfg.experimental.task_decoder.coef * task_loss
-        metrics |= task_metrics
+    lever_loss, lever_metrics = experimental.vae_loss(cfg.experimental, agent, z, batch)
+    if lever_metrics:  # a lever's loss (cfohlr.experimental), e.g. the task decoder's
+        loss = loss + lever_loss
+        metrics |= lever_metrics
     metrics["total"] = loss
     return loss, {k: float(v.detach()) for k, v in metrics.items()}
 
@@ -301,7 +300,7 @@ def vae_update(agent: Agent, optimizer: torch.optim.Optimizer, buffer: VAEBuffer
 
 
 VAE_CLIP_PARTS: tuple[str, ...] = ("encoder", "latent_prior", "reward_decoder", "state_decoder",
-                                   "task_decoder", "dispersion")
+                                   *experimental.PART_NAMES, "dispersion")
 """The VAE parts whose gradient norms vae.grad_clip clips, each on its own (VariBAD and SDVT clip
 the encoder and each decoder separately)."""
 

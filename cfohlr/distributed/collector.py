@@ -30,9 +30,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cfohlr import experimental
 from cfohlr.algo.storage import MetaEpisodeStorage
 from cfohlr.config import Config, ConfigError
-from cfohlr.experimental import oracle
 from cfohlr.models.factory import build_modules
 from cfohlr.rollout import run_batch, storage_hook
 from cfohlr.tasks import Sampler, TaskSpec
@@ -200,7 +200,7 @@ class RolloutWorker:
         self.agent, self.obs_rms, _ = build_modules(cpu_cfg, sizes["obs_dim"], sizes["act_dim"],
                                                     sizes["instr_dim"], sizes["n_components"])
         self.sampler = Sampler(n_envs, n_workers, cfg.env.horizon, cfg.env.n_roll, seed,
-                               goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+                               goal_observable=experimental.goal_observable(cfg.experimental))
 
     def node_id(self) -> str:
         """The Ray node this actor runs on."""

@@ -3,8 +3,8 @@
 A policy reads the belief through the encoder's current code, which moves with every VAE update;
 frozen late, the policy learns against a fixed code (ours; not VariBAD's or SDVT's). While frozen
 the VAE losses are still measured on one batch per iteration, so the curves go on. A schedule:
-changing it on --resume bends it. Hook: `frozen(settings, env_steps)`, asked by the trainer
-before each VAE update.
+changing it on --resume bends it. Hook: `encoder_frozen(settings, env_steps)`, asked through
+the registry by the trainer before each VAE update.
 """
 
 from __future__ import annotations
@@ -23,12 +23,13 @@ class Settings:
     throughout (the paper, VariBAD)."""
 
 
+RANGES = {"at_env_steps": (0, None, False)}
 LEGACY = {"train.freeze_encoder_at": "at_env_steps"}
 CHANGEABLE_ON_RESUME = True
 """A schedule, like train.*: --resume may set or move it."""
 
 
-def frozen(settings: Settings, env_steps: int) -> bool:
+def encoder_frozen(settings: Settings, env_steps: int) -> bool:
     """Whether the encoder is frozen for the iteration that starts after `env_steps`."""
     return settings.at_env_steps is not None and env_steps >= settings.at_env_steps
 

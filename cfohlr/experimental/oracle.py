@@ -2,7 +2,8 @@
 
 Meta-World's ML benchmarks hide the goal (the agent must infer it from rewards); with this on the
 sampler builds Meta-World's goal-observable envs instead. What PPO reaches then bounds what task
-inference can give. Hook: `goal_observable(settings)`, read by the sampler factories.
+inference can give. Hook: `goal_observable(settings)`, read through the registry by the sampler
+factories.
 """
 
 from __future__ import annotations

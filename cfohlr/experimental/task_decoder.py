@@ -5,16 +5,16 @@ It supervises the encoder with the goal during training only: the policy never s
 evaluation runs without the decoder. The targets are standardised per axis by the train goals
 (std floored at 1 cm, so a fixed axis does not blow up); the loss is the squared error summed
 over x, y, z of the standardised goal, averaged over latents and meta-episodes, weighted by
-`coef` in the VAE objective. Hook: `TaskDecoder.loss`, called by cfohlr.algo.vae_update when the
-agent has a task decoder (`build` returns None when the lever is off).
+`coef` in the VAE objective. Hooks (through the registry, cfohlr.experimental): `build` (the
+agent's `task_decoder`, None when the lever is off), `wants_goals` and `fit_goals` (the trainer's
+targets), `vae_loss` (cfohlr.algo.vae_update).
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from torch import Tensor, nn
@@ -33,6 +33,7 @@ class Settings:
     infers the goal from reward and state reconstruction alone)."""
 
 
+RANGES = {"coef": (0, None, False)}
 LEGACY = {"vae.task_loss_coef": "coef"}
 LEGACY_TENSORS = {"agent.goal_mean": "agent.task_decoder.goal_mean",
                   "agent.goal_std": "agent.task_decoder.goal_std",
@@ -77,11 +78,34 @@ def _decoder_class() -> type[nn.Module]:
     return TaskDecoder
 
 
-def build(settings: Settings, make_net: Callable[[], nn.Module]) -> nn.Module | None:
-    """The decoder (a TaskDecoder: `net` = make_net(), an MLP from z to 3 values, and the goal
-    statistics) or None when the lever is off (then make_net is not called, so no random
-    weights are drawn)."""
-    return _decoder_class()(make_net()) if settings.coef > 0 else None
+def build(settings: Settings, model_cfg: Any, mlp: Any) -> nn.Module | None:
+    """The decoder (a TaskDecoder: `net` = mlp(latent_dim, decoder_hidden, 3) with ReLUs, the
+    reward decoder's shape, and the goal statistics) or None when the lever is off (then no
+    random weights are drawn). model_cfg: cfohlr.config.ModelConfig; mlp: cfohlr.models' MLP."""
+    if not settings.coef > 0:
+        return None
+    return _decoder_class()(mlp(model_cfg.latent_dim, model_cfg.decoder_hidden, GOAL_DIM,
+                                activation="relu"))
+
+
+def wants_goals(settings: Settings) -> bool:
+    """The VAE batches carry each task's goal (B, 3) when the decoder is on."""
+    return settings.coef > 0
+
+
+def fit_goals(decoder: nn.Module, goals: Tensor) -> None:
+    """Standardise the targets by the train goals (N, 3) in metres."""
+    decoder.set_goal_stats(goals)
+
+
+def vae_loss(settings: Settings, decoder: nn.Module, z: Tensor, batch: Any
+             ) -> tuple[Tensor, dict[str, Tensor]]:
+    """(coef * the decoder's loss, {task_loss, task_error_m}) for sampled latents z (M, B, L)
+    and a VAE batch whose task_goal (B, 3) holds the goals in metres."""
+    if batch.task_goal is None:
+        raise ValueError("the agent has a task decoder: the VAE batch needs task_goal (B, 3)")
+    loss, metrics = decoder.loss(z, batch.task_goal)
+    return settings.coef * loss, metrics
 
 
 def label(settings: Settings) -> str | None:

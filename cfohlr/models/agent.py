@@ -21,8 +21,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from cfohlr import experimental
 from cfohlr.config import Config
-from cfohlr.experimental import task_decoder
 from cfohlr.models.belief_embedding import BeliefEmbedding
 from cfohlr.models.decoder import (
     MLP,
@@ -40,8 +40,8 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 # Parts that belong to the VAE (trained by the VAE objective only, cfohlr.algo.vae_update);
 # everything else is trained by PPO.
-_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder", "task_decoder",
-              "dispersion")
+_VAE_PARTS = ("encoder", "latent_prior", "reward_decoder", "state_decoder",
+              *experimental.PART_NAMES, "dispersion")
 _POLICY_PARTS = ("experts", "gate", "hypernet", "policy_mlp", "critic", "log_std",
                  "belief_embed")
 
@@ -107,11 +107,11 @@ class Agent(nn.Module):
         # have unit scale, so unnormalised the task signal is a small input. Buffers only, so
         # it is neither a VAE nor a policy parameter, and travels in the state_dict.
         self.belief_rms = RunningMeanStd((feat_dim,)) if cfg.ppo.norm_belief else None
-        # An experimental lever (cfohlr.experimental.task_decoder), built last so that every
-        # other weight is the same with and without it for a seed; None when off.
-        self.task_decoder = task_decoder.build(
-            cfg.experimental.task_decoder,
-            lambda: MLP(m.latent_dim, m.decoder_hidden, task_decoder.GOAL_DIM, activation="relu"))
+        # The experimental levers' parts (cfohlr.experimental, e.g. `self.task_decoder`), built
+        # last so that every other weight is the same with and without them for a seed; None
+        # when off.
+        for name, part in experimental.build_parts(cfg.experimental, m, MLP).items():
+            setattr(self, name, part)
         # SDVT's embedded belief (model.belief_embed_dim), built after every other part so that
         # the other weights of a seed are the same with and without it; None when off.
         self.belief_embed = (BeliefEmbedding(m.latent_dim, n_components, m.belief_embed_dim)

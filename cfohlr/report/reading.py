@@ -10,7 +10,6 @@ from typing import Any
 
 from cfohlr import experimental, stats
 from cfohlr.config import LAUNCH_FIELDS
-from cfohlr.experimental import oracle
 from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
 from cfohlr.ship import million_goal_given
@@ -78,7 +77,7 @@ def honest_reading(groups: Sequence[Group]) -> list[str]:
         groups = [g for g in groups if split in g.summary["splits"]]
         if not groups:
             return out
-    if any(oracle.goal_observable(experimental.settings_of(m.config.get("experimental"), oracle))
+    if any(experimental.goal_observable(m.config.get("experimental"))
            for g in groups for m in g.members):
         out.append("The goal is in the observation here (an oracle): nothing has to be inferred, "
                    "so these numbers measure the learner (PPO, the policy network, the reward "

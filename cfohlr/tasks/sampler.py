@@ -390,10 +390,10 @@ class Sampler:
     def for_run(cls, cfg: Config) -> Sampler:
         """The sampler a training run's config implies: cfg.env's layout, seeded by cfg.seed,
         with goal-observable envs when the experimental oracle is on."""
-        from cfohlr.experimental import oracle
+        from cfohlr import experimental
 
         return cls.from_config(cfg.env, cfg.seed,
-                               goal_observable=oracle.goal_observable(cfg.experimental.oracle))
+                               goal_observable=experimental.goal_observable(cfg.experimental))
 
     def _start_workers(self, start_method: str) -> None:
         import multiprocessing as mp
@@ -666,8 +666,8 @@ def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
     # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
     B = math.ceil(n_tasks / math.ceil(n_tasks / B))
     if goal_observable is None:
-        from cfohlr.experimental import oracle
+        from cfohlr import experimental
 
-        goal_observable = oracle.goal_observable(cfg.experimental.oracle)
+        goal_observable = experimental.goal_observable(cfg.experimental)
     return Sampler(B, min(n_workers, B), horizon or cfg.env.horizon, n_roll or cfg.env.n_roll,
                    seed, goal_observable=goal_observable)
