@@ -56,7 +56,9 @@ def no_ray_left() -> Iterator[None]:
 
 @pytest.mark.parametrize(("actors", "workers", "blocks", "actor_workers"), [
     (2, 0, [(0, 2), (2, 4)], 0),  # two actors stepping their envs in-process
-    (1, 2, [(0, 4)], 2),  # one actor stepping its envs in two sampler processes of its own
+    # one actor stepping its envs in two sampler processes of its own (slow: the same collect
+    # path as above with sampler workers, which tests/test_sampler.py covers locally)
+    pytest.param(1, 2, [(0, 4)], 2, marks=pytest.mark.slow),
 ])
 def test_ray_collect_is_the_local_collect(tmp_path: Path, actors: int, workers: int,
                                           blocks: list[tuple[int, int]], actor_workers: int) -> None:

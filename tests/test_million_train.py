@@ -36,7 +36,9 @@ def smoke(iterations: int, goal: bool = False, **train) -> object:
         train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter, **train))
 
 
-@pytest.mark.parametrize("goal", [True, False], ids=["goal-given", "goal-hidden"])
+# goal-given is slow-marked: the same CLI path as goal-hidden with one config field changed.
+@pytest.mark.parametrize("goal", [pytest.param(True, marks=pytest.mark.slow), False],
+                         ids=["goal-given", "goal-hidden"])
 def test_cli_trains_million_in_both_settings_and_the_checkpoint_loads(tmp_path, goal) -> None:
     out = tmp_path / "run"
     flag = "--million.goal-in-instruction" if goal else "--million.no-goal-in-instruction"

@@ -7,6 +7,8 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "train_budget.sh"
 
@@ -24,6 +26,7 @@ def _steps(run: Path) -> int:
     return json.loads((run / "checkpoint" / "meta.json").read_text())["env_steps"]
 
 
+@pytest.mark.slow  # ~30 s: two smoke runs twice through the script (make test-all runs it)
 def test_budget_script_trains_and_resumes(tmp_path):
     first = _run(tmp_path, 320)  # smoke: 320 env steps per iteration, so one iteration each
     assert first.count(" start ") == 2 and first.count("exited with 0") == 2, first
