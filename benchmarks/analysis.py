@@ -144,7 +144,7 @@ def bench_evaluate(ck, goals: int) -> dict:
     timing = report["timing"]
     return {"classes": len(report["splits"]["test"]["classes"]), "goals": goals,
             "horizon": report["settings"]["horizon"], "n_roll": report["settings"]["n_roll"],
-            "n_envs": ck.cfg.env.n_envs, "n_workers": ck.cfg.env.n_workers,
+            "n_envs": ck.cfg.env.n_envs, "n_workers": ck.cfg.launch.n_workers,
             "env_steps": timing["env_steps"], "rollouts_s": timing["wall_time_s"],
             "steps_per_s": timing["steps_per_s"], "total_s_with_setup": round(total, 1)}
 

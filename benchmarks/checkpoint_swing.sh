@@ -20,7 +20,7 @@ start=$("$python" -c "import json, sys; print(json.load(open(sys.argv[1]))['env_
         "$dst/checkpoint/meta.json")
 for k in $(seq 1 "$count"); do
     n=$((start + k * every))
-    "$cfohlr" train --out "$dst" --resume --train.total-env-steps "$n" --train.update-threads 1 \
+    "$cfohlr" train --out "$dst" --resume --train.total-env-steps "$n" --launch.update-threads 1 \
         --quiet > /dev/null 2>&1
     echo "$dst at $n env steps: $("$cfohlr" evaluate "$dst" --split train --goals 50 --no-write \
         --quiet --n-workers 0 2>&1 | grep 'train mean')"

@@ -6,7 +6,7 @@
 One trainer (the preset's envs, workers and agent) collects the same tasks with the local sampler
 and with Ray actors (started on this machine, or the RAY_ADDRESS cluster), alternating, the first
 round of each a warm-up (envs built, actors started); each ray layout of --actors in turn (by
-default env.ray_actors = 0, one actor per node stepping its envs in the preset's env.n_workers
+default launch.ray_actors = 0, one actor per node stepping its envs in the preset's launch.n_workers
 sampler processes, then two actors stepping their envs in-process). Prints both rates in env steps/s, their
 ratio, each actor's own rate, and what one iteration moves through the object store (the weights
 put once, the policy noise, the trajectories returned): the numbers docs/distributed.md plans
@@ -37,7 +37,7 @@ from cfohlr.train import Trainer
 
 
 def measure(trainer: Trainer, cfg, tasks: list, rounds: int) -> dict:
-    """Alternate local and ray collects of the same tasks (ray: cfg.env.ray_actors actors);
+    """Alternate local and ray collects of the same tasks (ray: cfg.launch.ray_actors actors);
     the first round of each is a warm-up. Rates, CPU per 1k env steps, traffic."""
     steps = cfg.steps_per_iter
     remote = open_collector(cfg, **trainer.sizes)
@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="collects per backend, the first a warm-up")
     parser.add_argument("--actors", type=int, nargs="+", default=[0, 2],
                         help="ray layouts to measure, one after the other: actor counts (0: the "
-                             "default, one per node); env.n_workers is shared among the actors "
+                             "default, one per node); launch.n_workers is shared among the actors "
                              "(default 0 2)")
     parser.add_argument("--n-envs", type=int, default=None, help="envs per collect (default the preset's)")
     parser.add_argument("--horizon", type=int, default=None, help="steps per rollout (default the preset's)")
@@ -104,15 +104,16 @@ def main() -> None:
         trainer = Trainer(cfg, Path(tmp) / "run", quiet=True)
         try:
             tasks = trainer.task_sampler.sample()
-            torch.set_num_threads(cfg.train.torch_threads)  # as Trainer.iteration collects
+            torch.set_num_threads(cfg.launch.torch_threads)  # as Trainer.iteration collects
             for n in args.actors:
-                layout_cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=n))
-                layouts.append(measure(trainer, layout_cfg, tasks, args.rounds))
+                layout = dataclasses.replace(cfg.launch, ray_actors=n)
+                layouts.append(measure(trainer, dataclasses.replace(cfg, launch=layout), tasks,
+                                       args.rounds))
         finally:
             trainer.sampler.close()
             trainer.lock.release()
     print(f"{args.preset} {args.variant}: {cfg.env.n_envs} envs x {cfg.env.meta_episode_len} steps "
-          f"per collect, local sampler with {cfg.env.n_workers} workers")
+          f"per collect, local sampler with {cfg.launch.n_workers} workers")
     for m in layouts:
         print(f"ray {m['actors']} actor(s) x {m['workers_per_actor']} sampler workers: "
               f"{m['ray_steps_per_s']:.0f} env steps/s ({m['actor_steps_per_s']:.0f} per actor); "
@@ -125,7 +126,7 @@ def main() -> None:
           f"{m['noise_bytes'] / 1e6:.2f} MB, trajectories returned "
           f"{m['trajectories_returned_bytes'] / 1e6:.2f} MB ({steps} env steps)")
     print(json.dumps({"preset": args.preset, "variant": args.variant, "n_envs": cfg.env.n_envs,
-                      "n_workers": cfg.env.n_workers, "horizon": cfg.env.horizon,
+                      "n_workers": cfg.launch.n_workers, "horizon": cfg.env.horizon,
                       "n_roll": cfg.env.n_roll, "env_steps_per_collect": steps, "layouts": layouts}))
 
 

@@ -69,7 +69,7 @@ def random_action_rate(cfg, meta_episodes: int) -> tuple[float, float]:
     """(steps/s, worker CPU-s per 10k steps) of random actions over whole meta-episodes."""
     tasks = ml10_mix(cfg)
     rng = np.random.default_rng(0)
-    with Sampler.from_config(cfg.env, 0) as sampler:
+    with Sampler.from_config(cfg.env, cfg.launch, 0) as sampler:
         sampler.set_tasks(tasks)
         sampler.reset()
         sampler.step(rng.uniform(-1, 1, (cfg.env.n_envs, 4)).astype(np.float32))  # warm-up
@@ -115,8 +115,9 @@ class PhaseClock:
 
 
 def trainer_rate(cfg, iterations: int) -> dict[str, float]:
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(
-        cfg.train, total_env_steps=10**9, checkpoint_every=10**6))
+    cfg = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, total_env_steps=10**9),
+        launch=dataclasses.replace(cfg.launch, checkpoint_every=10**6))
     with tempfile.TemporaryDirectory() as tmp:
         trainer = (MillionTrainer if cfg.variant == "million" else Trainer)(
             cfg, Path(tmp) / "run", quiet=True)
@@ -166,7 +167,7 @@ def main() -> None:
     parser.add_argument("--no-peer", action="store_true",
                         help="skip the random-action and CleanRL-style rows (ratios to them blank)")
     parser.add_argument("--update-threads", type=int, default=0,
-                        help="train.update_threads (0: all cores; 1 as the budget runs train)")
+                        help="launch.update_threads (0: all cores; 1 as the budget runs train)")
     parser.add_argument("--before", default="", metavar="FLAGS",
                         help="also time each variant with these `cfohlr train` config flags, in the "
                              "same run (e.g. \"$SHIPPED_VAE\": the VAE settings before issue 32)")
@@ -174,8 +175,8 @@ def main() -> None:
                         help="the trainer's device (cuda: acting and updates on the GPU)")
     args = parser.parse_args()
     cfg = preset("ml10")
-    cfg = dataclasses.replace(cfg, device=args.device, train=dataclasses.replace(
-        cfg.train, update_threads=args.update_threads))
+    cfg = dataclasses.replace(cfg, launch=dataclasses.replace(
+        cfg.launch, device=args.device, update_threads=args.update_threads))
     print(f"load average at start: {os.getloadavg()[0]:.1f}; {os.cpu_count()} CPUs; device {args.device}")
     print(f"{'what':<38} {'steps/s':>8} {'/peer':>6} {'/random':>8}  CPU-s per 10k steps")
     if args.no_peer:
@@ -204,9 +205,9 @@ def main() -> None:
               + f", VAE {r['vae_wall']:.1f}, PPO {r['ppo_wall']:.1f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
-    bound = peak + cfg.env.n_workers * children
+    bound = peak + cfg.launch.n_workers * children
     print(f"peak RSS: main process {peak:.2f} GB, largest worker {children:.2f} GB "
-          f"(ML10 training: main + {cfg.env.n_workers} workers <= {bound:.2f} GB)")
+          f"(ML10 training: main + {cfg.launch.n_workers} workers <= {bound:.2f} GB)")
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 

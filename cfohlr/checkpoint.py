@@ -326,10 +326,10 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     if device is not None:
         import dataclasses
 
-        cfg = dataclasses.replace(cfg, device=device)
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise CheckpointError(f"{path} asks for device {cfg.device!r} but CUDA is not available; "
-                              "load it with device='cpu' (CLI: --device cpu)")
+        cfg = dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, device=device))
+    if cfg.launch.device.startswith("cuda") and not torch.cuda.is_available():
+        raise CheckpointError(f"{path} asks for device {cfg.launch.device!r} but CUDA is not "
+                              "available; load it with device='cpu' (CLI: --device cpu)")
     try:
         sizes = {k: int(meta[k]) for k in ("obs_dim", "act_dim", "instr_dim", "n_components")}
     except (KeyError, TypeError, ValueError) as e:
@@ -360,7 +360,8 @@ def load(path: str | Path, device: str | None = None, with_optim: bool = False) 
     if with_optim and (path / "optim.pt").exists():
         _verify(path, "optim.pt", checksums)
         try:
-            optim_state = torch.load(path / "optim.pt", map_location=cfg.device, weights_only=True)
+            optim_state = torch.load(path / "optim.pt", map_location=cfg.launch.device,
+                                     weights_only=True)
         except Exception as e:
             raise CheckpointError(f"{path}/optim.pt is corrupt ({type(e).__name__}); delete it to "
                                   "load the weights without optimiser state") from None

@@ -20,12 +20,6 @@ VARIANTS: tuple[str, ...] = ("cfohlr", "no_c2f", "no_hlc", "varibad", "gmvae", "
                              "million")
 VIRTUAL_VARIANTS: tuple[str, ...] = ("sdvt", "ldm")
 """The variants that also train the policy on rewards the VAE's decoder gives (cfohlr.algo.virtual)."""
-LAUNCH_FIELDS: tuple[str, ...] = ("device", "train.checkpoint_every", "train.torch_threads",
-                                  "train.update_threads", "env.n_workers", "env.backend",
-                                  "env.ray_actors")
-"""Config fields ("section.name") that say how a run is launched (where it runs, the processes
-and threads that step and update, how often it saves), not what it learns from: free on
---resume, never a setting in the report. The one list of them (issue 33)."""
 
 
 @dataclass(frozen=True)
@@ -46,20 +40,10 @@ class EnvConfig:
     """Rollouts per meta-episode on one task; the encoder memory spans all of them (paper: 2)."""
     n_envs: int = 10
     """B: environments stepped in lock-step, each on its own task (SDVT ML10: 10 processes)."""
-    n_workers: int = 2
-    """Worker processes of the sampler (0 = step every env in the main process). 2 = the cores here.
-    The ray backend shares them among its actors (an actor with fewer than 2 steps in-process)."""
     instances_per_category: int = 2
     """Tasks of one category in a training batch, so the local contrastive loss has negatives (ours)."""
     instructions_file: str | None = None
     """TOML/JSON file {class_name: instruction} overriding the packaged instructions."""
-    backend: Literal["local", "ray"] = "local"
-    """Who collects the meta-episodes: local = this machine's shared-memory sampler (n_workers
-    processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the
-    acting agent (needs the distributed extra; RAY_ADDRESS or `ray start` for a cluster)."""
-    ray_actors: int = 0
-    """Rollout actors of the ray backend (each owns a group of the n_envs envs and steps them in
-    its share of n_workers sampler processes); 0 = one per node of the Ray cluster, at most n_envs."""
 
     @property
     def meta_episode_len(self) -> int:
@@ -302,10 +286,31 @@ class MillionConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How long to train and how to save."""
+    """How long to train."""
 
     total_env_steps: int = 20_000_000
     """Environment steps to train for."""
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """How a run is launched: where it runs, the processes and threads that step and update, how
+    often it saves. Not what it learns from, so outside a run's identity: free on --resume, never
+    a setting in the report or card. The one definition of a launch field (issue 33)."""
+
+    device: str = "cpu"
+    """cpu or cuda."""
+    n_workers: int = 2
+    """Worker processes of the sampler (0 = step every env in the main process). 2 = the cores here.
+    The ray backend shares them among its actors (an actor with fewer than 2 steps in-process)."""
+    backend: Literal["local", "ray"] = "local"
+    """Who collects the meta-episodes: local = this machine's shared-memory sampler (n_workers
+    processes); ray = Ray actors, each running whole meta-episodes on its envs with a copy of the
+    acting agent (needs the distributed extra; RAY_ADDRESS or `ray start` for a cluster)."""
+    ray_actors: int = 0
+    """Rollout actors of the ray backend (each owns a group of the env.n_envs envs and steps them
+    in its share of n_workers sampler processes); 0 = one per node of the Ray cluster, at most
+    env.n_envs."""
     checkpoint_every: int = 10
     """Save a checkpoint every N iterations (and always at the end or on SIGINT/SIGTERM)."""
     torch_threads: int = 1
@@ -327,8 +332,6 @@ class Config:
     transformer over GloVe instruction words and observations, trained by V-MPO; no VAE)."""
     seed: int = 0
     """Seed of torch, numpy and the task sampling."""
-    device: str = "cpu"
-    """cpu or cuda."""
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -340,6 +343,8 @@ class Config:
     """Million's setting (the million variant only; any other variant refuses a change here)."""
     experimental: ExperimentalConfig = field(default_factory=ExperimentalConfig)
     """Research levers, all off by default; none is the paper's method (cfohlr/experimental/)."""
+    launch: LaunchConfig = field(default_factory=LaunchConfig)
+    """How the run is launched (device, processes, threads, saves), not what it learns from."""
 
     # Derived switches of the variant (design.md: the ablations are the same code with parts off).
     @property
@@ -433,13 +438,14 @@ def _reference_vae(vae: VAEConfig, env_steps_per_iter: int) -> VAEConfig:
 def _presets() -> dict[str, Config]:
     base = Config()
     smoke = Config(
-        env=EnvConfig(benchmark="smoke", horizon=40, n_envs=4, n_workers=0, instances_per_category=2),
+        env=EnvConfig(benchmark="smoke", horizon=40, n_envs=4, instances_per_category=2),
         model=_replace(base.model, gru_hidden=32, expert_hidden=(32,), moe_dim=16, policy_hidden=(32,),
                        critic_hidden=(32,), hyper_hidden=16, n_experts=2),
         vae=_replace(base.vae, buffer_meta_episodes=8, batch_meta_episodes=4, elbo_timesteps=8,
                      decode_timesteps=8, updates_per_iter=1),
         ppo=_replace(base.ppo, minibatches=2, epochs=2),
-        train=TrainConfig(total_env_steps=4 * 80 * 4, checkpoint_every=2),
+        train=TrainConfig(total_env_steps=4 * 80 * 4),
+        launch=LaunchConfig(n_workers=0, checkpoint_every=2),
     )
     # The benchmark presets take the VAE of the references' configs (_reference_vae, decoders
     # 64-64-32); the shipped checkpoints were trained before, with VAEConfig's defaults (their
@@ -522,8 +528,6 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "env.horizon": (1, 500, False),  # Meta-World's max_path_length
     "env.n_roll": (1, None, False),
     "env.n_envs": (1, None, False),
-    "env.n_workers": (0, None, False),
-    "env.ray_actors": (0, None, False),
     "env.instances_per_category": (1, None, False),
     "model.state_embed_dim": (1, None, False),
     "model.action_embed_dim": (1, None, False),
@@ -563,13 +567,15 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "vae.tbptt": (0, None, False),
     "vae.decoder_dropout": (0, 1, False),
     "train.total_env_steps": (1, None, False),
-    "train.checkpoint_every": (1, None, False),
-    "train.torch_threads": (1, None, False),
-    "train.update_threads": (0, None, False),
     "virtual.ratio": (0, 1, False),
     "virtual.ratio_per_1e8": (0, None, False),
     "virtual.beta": (0, None, True),
     "million.action_repeat": (1, None, False),
+    "launch.n_workers": (0, None, False),
+    "launch.ray_actors": (0, None, False),
+    "launch.checkpoint_every": (1, None, False),
+    "launch.torch_threads": (1, None, False),
+    "launch.update_threads": (0, None, False),
     **experimental.ranges(),
 }
 
@@ -695,8 +701,8 @@ def config_problems(cfg: Config, classes: tuple[str, ...] | None = None) -> list
 
     walk(cfg, "")
     if not problems:
-        if not re.fullmatch(r"cpu|cuda(:\d+)?", str(cfg.device)):
-            report("device", cfg.device, "must be cpu, cuda or cuda:N")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", str(cfg.launch.device)):
+            report("launch.device", cfg.launch.device, "must be cpu, cuda or cuda:N")
         lo, hi = cfg.model.action_std_min, cfg.model.action_std_max
         if (lo, hi) != (0.0, 0.0) and not 0 < lo < hi:
             report("model.action_std_min", lo,
@@ -733,9 +739,9 @@ def _virtual_problems(cfg: Config) -> list[str]:
     if cfg.virtual_kind == "ldm" and cfg.env.n_envs < 2:
         return ["env.n_envs = 1: ldm mixes the latents of the other envs of an iteration, so it "
                 "needs at least 2 (--env.n-envs)"]
-    if cfg.env.backend == "ray":
-        return [f"env.backend = 'ray': variant {cfg.variant}'s virtual rewards need the local "
-                "collector, which steps every env in this process (--env.backend local)"]
+    if cfg.launch.backend == "ray":
+        return [f"launch.backend = 'ray': variant {cfg.variant}'s virtual rewards need the local "
+                "collector, which steps every env in this process (--launch.backend local)"]
     return []
 
 
@@ -751,9 +757,9 @@ def _million_problems(cfg: Config) -> list[str]:
         return [f"env.horizon = {cfg.env.horizon}: million's rollouts end on an agent step, so "
                 f"the horizon must be a multiple of million.action_repeat = {repeat} "
                 "(--env.horizon or --million.action-repeat)"]
-    if cfg.env.backend == "ray":
-        return ["env.backend = 'ray': million's transformer acts on every env in this process "
-                "(--env.backend local)"]
+    if cfg.launch.backend == "ray":
+        return ["launch.backend = 'ray': million's transformer acts on every env in this process "
+                "(--launch.backend local)"]
     return []
 
 

@@ -1,19 +1,22 @@
 """Reading a checkpoint's config.json: the migration of older configs to today's Config, and
-`read_config(folder)`, the one call every reader makes.
+`read_config(folder)`, the one call every reader makes; and the old spellings of Config flags.
 
 A config.json is kept as written; reading it sets the options a checkpoint predates to what it
-used (`_ADDED_OPTIONS`), moves options that were research levers to or from
-cfohlr.experimental, and refuses a checkpoint trained with a lever since deleted. No torch.
+used (`_ADDED_OPTIONS`), moves the launch fields into the launch section (`LAUNCH_MOVED`) and
+options that were research levers to or from cfohlr.experimental, and refuses a checkpoint
+trained with a lever since deleted. The command line takes the launch fields' old flags
+(`--device`, `--env.n-workers`, ...) as aliases of today's (`upgrade_flags`). No torch.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from cfohlr.config import Config, from_dict
+from cfohlr.config import Config, LaunchConfig, from_dict
 from cfohlr.experimental import LEVERS
 
 CONFIG_FILE = "config.json"
@@ -35,9 +38,6 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("vae", "kl_to"): "prior",
     ("vae", "contrastive_mean"): "pooled",
     ("vae", "similarity"): "cosine",
-    # Before the ray backend and the two overlap options, every run stepped locally in lock-step:
-    ("env", "backend"): "local",
-    ("env", "ray_actors"): 0,
     ("model", "gate_logit_scale"): 1.0,  # before it, the gate was eq. 4 as printed
     # Before the reference VAE settings became options (issue 32), the VAE ran as these say:
     ("vae", "reduction"): "ours",
@@ -50,6 +50,59 @@ _ADDED_OPTIONS: dict[tuple[str, str], Any] = {
     ("model", "action_std_max"): 0.0,
     ("model", "belief_embed_dim"): 0,
 }
+
+LAUNCH_MOVED: dict[str, str] = {
+    "device": "device",
+    "env.n_workers": "n_workers",
+    "env.backend": "backend",
+    "env.ray_actors": "ray_actors",
+    "train.checkpoint_every": "checkpoint_every",
+    "train.torch_threads": "torch_threads",
+    "train.update_threads": "update_threads",
+}
+"""Where each launch field was before the launch section (issue 33): the old "section.name" (or
+top-level name) -> its LaunchConfig field. An older config.json's values move there (a checkpoint
+that predates a field gets LaunchConfig's default: before the ray backend every run stepped
+locally), and the old flags are aliases of `--launch.*`."""
+
+_LAUNCH_FLAGS: dict[str, str] = {
+    **{f"--{old}".replace("_", "-"): new for old, new in LAUNCH_MOVED.items()},
+    **{f"--launch.{f.name}".replace("_", "-"): f.name for f in dataclasses.fields(LaunchConfig)},
+}
+"""Every flag of a launch field, old and new, in dashes -> the LaunchConfig field it sets."""
+
+
+def launch_field_of(arg: str) -> str | None:
+    """The LaunchConfig field a command-line token sets (`--launch.update-threads`, or an old
+    spelling: `--train.update_threads`, `--device=cuda`), else None."""
+    flag = arg.partition("=")[0]
+    return _LAUNCH_FLAGS.get(flag.replace("_", "-")) if flag.startswith("--") else None
+
+
+def upgrade_flags(args: Sequence[str]) -> list[str]:
+    """Config flags with every launch flag spelled as today's `--launch.field-name` (the old ones,
+    with dashes or underscores and in `--flag=value` form too, are aliases); the rest as given."""
+    out = []
+    for arg in args:
+        name = launch_field_of(arg)
+        _, eq, value = arg.partition("=")
+        out.append(arg if name is None else f"--launch.{name.replace('_', '-')}{eq}{value}")
+    return out
+
+
+def _move_launch_fields(data: dict[str, Any]) -> None:
+    """The launch fields of an older config.json moved into its "launch" section, every field
+    spelled out (LaunchConfig's default where the checkpoint predates it)."""
+    moved: dict[str, Any] = {}
+    for old, new in LAUNCH_MOVED.items():
+        section, _, name = old.rpartition(".")
+        part = data.get(section) if section else data
+        if isinstance(part, dict) and name in part:
+            moved[new] = part.pop(name)
+    launch = data.get("launch", {})
+    if isinstance(launch, dict):
+        data["launch"] = {**dataclasses.asdict(LaunchConfig()), **moved, **launch}
+
 
 # Levers that became core options: (lever, field) -> (section, name). A config.json written while
 # the option was a lever keeps its value.
@@ -82,8 +135,9 @@ _REMOVED_OPTIONS: dict[tuple[str, str], Any] = {
 
 def upgrade_config(data: dict[str, Any]) -> dict[str, Any]:
     """A config.json of an older checkpoint in today's layout: the options it predates set to
-    what it used, experimental options moved under "experimental". Raises ConfigFileError for a
-    checkpoint trained with a lever that was deleted."""
+    what it used, launch fields moved under "launch", experimental options under "experimental".
+    Raises ConfigFileError for a checkpoint trained with a lever that was deleted."""
+    _move_launch_fields(data)
     experimental = data.get("experimental")
     for (lever_name, option), (section, name) in _GRADUATED.items():
         settings = experimental.get(lever_name) if isinstance(experimental, dict) else None

@@ -66,10 +66,10 @@ class MillionTrainer(TrainingRun):
         cfg = self.cfg
         t0 = time.perf_counter()
         tasks = self.task_sampler.sample()
-        torch.set_num_threads(cfg.train.torch_threads)
+        torch.set_num_threads(cfg.launch.torch_threads)
         windows, stats = self.collect(tasks)
         t_collect = time.perf_counter() - t0
-        torch.set_num_threads(cfg.train.update_threads or os.cpu_count() or 1)
+        torch.set_num_threads(cfg.launch.update_threads or os.cpu_count() or 1)
         metrics = self.update_policy(windows)
         elapsed = time.perf_counter() - t0
         env_steps = cfg.env.n_envs * cfg.env.meta_episode_len

@@ -19,7 +19,7 @@ from typing import Any
 
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import experimental, run_lock
-from cfohlr.config import LAUNCH_FIELDS, Config, to_dict
+from cfohlr.config import Config, to_dict
 
 CHECKPOINT_DIR = "checkpoint"
 RUN_FILES = frozenset({"progress.csv", "tb", "train.log", CHECKPOINT_DIR, f".{CHECKPOINT_DIR}.tmp",
@@ -55,8 +55,8 @@ def check_run_folder(out: str | Path, resume: bool) -> None:
 def resume_changes(saved: Config, cfg: Config) -> list[str]:
     """The fields ("section.name") where `cfg` differs from the checkpoint's `saved` config.
     Raises RunFolderError when one of them is part of the method: only train.* (the schedules,
-    which may be extended), how the run is launched (LAUNCH_FIELDS) and the levers that say so
-    (CHANGEABLE_ON_RESUME) may change on resume."""
+    which may be extended), how the run is launched (launch.*, cfohlr.config.LaunchConfig) and
+    the levers that say so (CHANGEABLE_ON_RESUME) may change on resume."""
     da, db = to_dict(saved), to_dict(cfg)
     changed: list[str] = []
     for key in da:
@@ -64,10 +64,10 @@ def resume_changes(saved: Config, cfg: Config) -> list[str]:
             changed += [f"{key}.{k}" for k in da[key] if da[key][k] != db[key].get(k)]
         elif da[key] != db[key]:
             changed.append(key)
-    free = ("train.", *LAUNCH_FIELDS, *experimental.changeable_on_resume())
+    free = ("train.", "launch.", *experimental.changeable_on_resume())
     if any(not k.startswith(free) for k in changed):
         raise RunFolderError(f"--resume: the config differs from the checkpoint's in {changed}; "
-                             "only train.*, device and schedules may change on resume")
+                             "only train.*, launch.* and schedules may change on resume")
     return changed
 
 

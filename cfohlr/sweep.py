@@ -34,6 +34,7 @@ from typing import Any
 from cfohlr import checkpoint as ckpt_io
 from cfohlr import run_lock
 from cfohlr.config import PRESETS, VARIANTS, preset
+from cfohlr.config_migration import launch_field_of
 from cfohlr.distributed import import_ray, init_ray
 from cfohlr.run_folder import CHECKPOINT_DIR, RunFolderError, check_run_folder
 
@@ -113,7 +114,7 @@ def trial_state(trial: Trial, budget: int) -> str:
 def default_cpus(preset_name: str) -> int:
     """CPUs a trial of the preset holds: its env worker processes (the learner waits while
     they step), at least one."""
-    return max(1, preset(preset_name).env.n_workers)
+    return max(1, preset(preset_name).launch.n_workers)
 
 
 def trial_command(trial: Trial, state: str, budget: int, cpus: int, extra: Sequence[str]) -> list[str]:
@@ -126,8 +127,8 @@ def trial_command(trial: Trial, state: str, budget: int, cpus: int, extra: Seque
         cmd.append("--resume")
     cmd += ["--variant", trial.variant, "--seed", str(trial.seed),
             "--train.total-env-steps", str(budget)]
-    if not any(a.split("=")[0] in ("--train.update-threads", "--train.update_threads") for a in extra):
-        cmd += ["--train.update-threads", str(cpus)]
+    if not any(launch_field_of(a) == "update_threads" for a in extra):
+        cmd += ["--launch.update-threads", str(cpus)]
     return cmd + list(extra)
 
 

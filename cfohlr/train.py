@@ -58,7 +58,7 @@ class Trainer(TrainingRun):
         self.class_instr = torch.stack([self.instr[c] for c in self.benchmark.train_classes])
         self.n_components = cfg.n_components_for(len(self.benchmark.train_classes))
         self.sampler = sampler or Sampler.for_run(cfg)
-        self.remote = None  # the ray backend's collector, when env.backend = ray
+        self.remote = None  # the ray backend's collector, when launch.backend = ray
         self.agent, self.obs_rms, self.reward_scaler = build_modules(
             cfg, self.sampler.obs_dim, self.sampler.act_dim, instr_dim, self.n_components)
         # The hidden goals: targets of the experimental task decoder and, on one-class benchmarks,
@@ -74,7 +74,7 @@ class Trainer(TrainingRun):
             if self.goals_in_vae:
                 experimental.fit_goals(self.agent, goals)
         self.goal_readout = GoalReadout() if one_class else None
-        if cfg.env.backend == "ray":
+        if cfg.launch.backend == "ray":
             from cfohlr.distributed import open_collector  # the optional extra, imported on use
 
             try:
@@ -104,13 +104,13 @@ class Trainer(TrainingRun):
         normaliser statistics -> the progress row."""
         t0 = time.perf_counter()
         tasks = self.task_sampler.sample()
-        torch.set_num_threads(self.cfg.train.torch_threads)
+        torch.set_num_threads(self.cfg.launch.torch_threads)
         batch = self.collect(tasks)
         t_collect = time.perf_counter() - t0
         encoder_frozen = experimental.encoder_frozen(self.cfg.experimental,
                                                self.state.env_steps)
         # Updates run while the env workers idle, so they may use every core.
-        torch.set_num_threads(self.cfg.train.update_threads or os.cpu_count() or 1)
+        torch.set_num_threads(self.cfg.launch.update_threads or os.cpu_count() or 1)
         vae_metrics = self.update_vae(batch, encoder_frozen)
         rewards = self.policy_rewards(batch.storage, batch.real)
         advantages, returns = compute_gae(rewards, batch.storage.values, batch.last_value,

@@ -91,10 +91,10 @@ class TrainingRun(abc.ABC):
                 if cfg.variant == "million" else f"variant {cfg.variant} learns by PPO: train it "
                 "with cfohlr.train.Trainer (`cfohlr train` picks the trainer)")
         self.quiet = quiet
-        self.device = torch.device(cfg.device)
+        self.device = torch.device(cfg.launch.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ConfigError(f"device = {cfg.device!r}: CUDA is not available on this machine "
-                              "(--device cpu)")
+            raise ConfigError(f"launch.device = {cfg.launch.device!r}: CUDA is not available on "
+                              "this machine (--launch.device cpu)")
         self.folder = RunFolder(out, resume)
         self.out = self.folder.path
         self.lock = self.folder.lock
@@ -160,7 +160,7 @@ class TrainingRun(abc.ABC):
     # ---------------------------------------------------------------- the run
     def run(self, until: Callable[[Any], bool] | None = None) -> Path:
         """Iterate to train.total_env_steps, a stop signal (then stop_signal holds it) or
-        `until(self)` true after an iteration; save every train.checkpoint_every iterations and
+        `until(self)` true after an iteration; save every launch.checkpoint_every iterations and
         at the end. Returns the checkpoint folder. Raises TrainingDiverged, without saving, when
         a row or a weight is not finite."""
         cfg, folder = self.cfg, self.folder
@@ -180,7 +180,7 @@ class TrainingRun(abc.ABC):
                     check_finite(row, self)
                     folder.log(row)
                     _show(bar, row, cfg.env.n_roll)
-                    if self.state.iteration % cfg.train.checkpoint_every == 0:
+                    if self.state.iteration % cfg.launch.checkpoint_every == 0:
                         self.save()
                     if until is not None and until(self):
                         break
@@ -219,7 +219,7 @@ class TrainingRun(abc.ABC):
         meta = {**self.sizes, "variant": self.cfg.variant, "benchmark": self.benchmark.name,
                 "seed": self.cfg.seed, "iteration": self.state.iteration,
                 "env_steps": self.state.env_steps, "wall_time_s": round(self.state.wall_time_s, 2),
-                "device": self.cfg.device, "versions": ckpt_io.versions(),
+                "device": self.cfg.launch.device, "versions": ckpt_io.versions(),
                 "git_commit": self.git_commit,
                 "task_sampler_rng": self.task_sampler.rng.bit_generator.state}
         path = self.folder.save(self.cfg, meta | self._learner_meta(),
@@ -229,7 +229,7 @@ class TrainingRun(abc.ABC):
         return path
 
     def _restore(self) -> None:
-        ck = ckpt_io.load(self.folder.checkpoint, device=self.cfg.device, with_optim=True)
+        ck = ckpt_io.load(self.folder.checkpoint, device=self.cfg.launch.device, with_optim=True)
         resume_changes(ck.cfg, self.cfg)
         self.agent.load_state_dict(ck.agent.state_dict())
         self.obs_rms.load_state_dict(ck.obs_rms.state_dict())

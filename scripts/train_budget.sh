@@ -24,7 +24,7 @@ mkdir -p "$RUNS_DIR"
 
 train_one() {  # variant seed
     local out="$RUNS_DIR/$PRESET-$1-s$2"
-    local common=(--train.total-env-steps "$BUDGET" --train.update-threads 1 --quiet)
+    local common=(--train.total-env-steps "$BUDGET" --launch.update-threads 1 --quiet)
     if [ -f "$out/checkpoint/config.json" ]; then
         echo "$(date -u +%FT%TZ) resume $out to $BUDGET steps"
         "$CFOHLR" train --out "$out" --resume "${common[@]}" >> "$out.log" 2>&1

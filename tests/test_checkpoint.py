@@ -149,6 +149,32 @@ def test_checkpoint_from_before_the_redesign_loads(tmp_path):
     assert torch.equal(a0, a1)
 
 
+@pytest.mark.parametrize("ray", [False, True], ids=["before-ray", "with-ray"])
+def test_an_older_config_json_has_its_launch_fields_moved_into_launch(tmp_path, ray):
+    """A config.json from before the launch section (issue 33: device at the top, n_workers in
+    env, checkpoint_every and the threads in train) loads with those values under launch; one
+    from before the ray backend gets LaunchConfig's local backend. Nothing else changes."""
+    from cfohlr.config import LaunchConfig
+
+    cfg, meta, agent, obs_rms, scaler = make("varibad")
+    ckpt_io.save(tmp_path / "ck", cfg, meta, agent, obs_rms, scaler)
+
+    def old_layout(data):
+        del data["launch"]
+        data["device"] = "cpu"
+        data["env"]["n_workers"] = 1
+        data["train"] |= {"checkpoint_every": 7, "torch_threads": 2, "update_threads": 1}
+        if ray:
+            data["env"] |= {"backend": "ray", "ray_actors": 3}
+
+    _rewrite_config(tmp_path / "ck", old_layout)
+    ck = ckpt_io.load(tmp_path / "ck")
+    moved = {"backend": "ray", "ray_actors": 3} if ray else {}
+    assert ck.cfg.launch == LaunchConfig(device="cpu", n_workers=1, checkpoint_every=7,
+                                         torch_threads=2, update_threads=1, **moved)
+    assert ck.cfg == dataclasses.replace(cfg, launch=ck.cfg.launch)
+
+
 def test_a_graduated_lever_keeps_its_value_in_the_core_option(tmp_path):
     """A run trained while the gate scale was a lever (experimental.gate_scale.logit_scale) loads
     with model.gate_logit_scale set to it, and its gate gives the same weights."""

@@ -81,6 +81,37 @@ def test_train_help_still_lists_the_config_fields(capsys):
     assert "--preset" in out and "--env.n-envs INT" in out
 
 
+def test_the_launch_fields_old_flags_are_aliases_of_launch():
+    """Each launch field's old flag (`--device`, `--env.n-workers`, `--train.update-threads`, ...:
+    issue 33 moved them into the launch section), with dashes or underscores, `--flag value` or
+    `--flag=value`, gives the Config its `--launch.*` flag gives; all of them at once too."""
+    import dataclasses
+
+    from cfohlr.cli.config_args import parse_config
+    from cfohlr.config import LaunchConfig, preset
+    from cfohlr.config_migration import LAUNCH_MOVED
+
+    assert sorted(LAUNCH_MOVED.values()) == sorted(f.name for f in dataclasses.fields(LaunchConfig))
+    default = preset("smoke")
+    values = {"device": "cuda", "n_workers": "3", "backend": "ray", "ray_actors": "2",
+              "checkpoint_every": "7", "torch_threads": "2", "update_threads": "1"}
+    new_args = [a for name, v in values.items() for a in (f"--launch.{name.replace('_', '-')}", v)]
+    expected = parse_config(default, new_args, prog="t")
+    assert expected == dataclasses.replace(default, launch=LaunchConfig(
+        device="cuda", n_workers=3, backend="ray", ray_actors=2, checkpoint_every=7,
+        torch_threads=2, update_threads=1))
+    old_args = []
+    for old, name in LAUNCH_MOVED.items():
+        want = getattr(expected.launch, name)
+        for flag in {f"--{old}".replace("_", "-"), f"--{old}"}:
+            for args in ([flag, values[name]], [f"{flag}={values[name]}"]):
+                got = parse_config(default, args, prog="t")
+                assert got == dataclasses.replace(default, launch=dataclasses.replace(
+                    default.launch, **{name: want})), args
+        old_args += [f"--{old}", values[name]]
+    assert parse_config(default, old_args, prog="t") == expected
+
+
 # tyro 1.0.17's box for `--env.n-envs abc`, as it prints it where stdout is UTF-8.
 UTF8_BOX = """\
 ╭─ Value error ────────────────────────────────────────────────────────────────╮

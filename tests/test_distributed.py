@@ -1,5 +1,5 @@
 """The ray rollout backend (cfohlr.distributed): the same trajectories as the local sampler, a
-training run through `cfohlr train --env.backend ray`, actors on two nodes of a local cluster, and
+training run through `cfohlr train --launch.backend ray`, actors on two nodes of a local cluster, and
 the one-line error without Ray. Each test starts its own Ray (a few seconds on this machine) and
 leaves none running."""
 
@@ -41,8 +41,9 @@ H = 10  # short rollouts: 2 * H steps per meta-episode
 
 def _smoke(backend: str, actors: int = 0, workers: int = 0, variant: str = "varibad"):
     base = preset("smoke")
-    return dataclasses.replace(base, variant=variant, env=dataclasses.replace(
-        base.env, horizon=H, backend=backend, ray_actors=actors, n_workers=workers))
+    return dataclasses.replace(
+        base, variant=variant, env=dataclasses.replace(base.env, horizon=H),
+        launch=dataclasses.replace(base.launch, backend=backend, ray_actors=actors, n_workers=workers))
 
 
 @pytest.fixture(autouse=True)
@@ -107,18 +108,18 @@ def test_ray_collect_is_the_local_collect(tmp_path: Path, actors: int, workers: 
 def test_cli_train_with_the_ray_backend_writes_the_local_runs_checkpoint(tmp_path: Path) -> None:
     args = ["--preset", "smoke", "--variant", "varibad", "--env.horizon", str(H),
             "--train.total-env-steps", str(2 * 4 * 2 * H), "--quiet"]
-    assert cli.main(["train", *args, "--env.backend", "ray", "--out", str(tmp_path / "ray")]) == 0
+    assert cli.main(["train", *args, "--launch.backend", "ray", "--out", str(tmp_path / "ray")]) == 0
     assert cli.main(["train", *args, "--out", str(tmp_path / "local")]) == 0
     ck = ckpt_io.load(tmp_path / "ray" / "checkpoint")
     ref = ckpt_io.load(tmp_path / "local" / "checkpoint")
-    assert ck.cfg.env.backend == "ray" and ck.meta["env_steps"] == 2 * 4 * 2 * H
+    assert ck.cfg.launch.backend == "ray" and ck.meta["env_steps"] == 2 * 4 * 2 * H
     ours, theirs = ck.agent.state_dict(), ref.agent.state_dict()
     assert all(torch.equal(ours[k], theirs[k]) for k in theirs)  # same seed, same run
 
 
 @pytest.mark.slow
 def test_sigterm_to_a_ray_backend_trainer_saves_and_stops_ray(tmp_path: Path) -> None:
-    """SIGTERM to `cfohlr train --env.backend ray`: the iteration finishes, the checkpoint is
+    """SIGTERM to `cfohlr train --launch.backend ray`: the iteration finishes, the checkpoint is
     saved, exit 143, and the Ray it started is gone (no raylet of its session left)."""
     import os
     import signal
@@ -128,8 +129,8 @@ def test_sigterm_to_a_ray_backend_trainer_saves_and_stops_ray(tmp_path: Path) ->
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     proc = subprocess.Popen([sys.executable, "-m", "cfohlr", "train", "--preset", "smoke", "--variant",
-                             "varibad", "--env.backend", "ray", "--env.horizon", str(H),
-                             "--train.total-env-steps", "1000000", "--train.checkpoint-every", "1000",
+                             "varibad", "--launch.backend", "ray", "--env.horizon", str(H),
+                             "--train.total-env-steps", "1000000", "--launch.checkpoint-every", "1000",
                              "--quiet", "--out", str(out)], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
@@ -163,8 +164,10 @@ def test_two_node_cluster_collects_from_actors_on_both_nodes(tmp_path: Path) -> 
         nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
         assert len(nodes) == 2
         base = preset("ml1")
-        cfg = dataclasses.replace(base, variant="varibad", env=dataclasses.replace(
-            base.env, horizon=5, n_envs=4, instances_per_category=4, backend="ray", ray_actors=2))
+        cfg = dataclasses.replace(
+            base, variant="varibad",
+            env=dataclasses.replace(base.env, horizon=5, n_envs=4, instances_per_category=4),
+            launch=dataclasses.replace(base.launch, backend="ray", ray_actors=2))
         trainer = Trainer(cfg, tmp_path / "run", quiet=True)
         try:
             assert not trainer.remote.owns_ray  # joined the cluster this process connected to
@@ -196,16 +199,17 @@ def test_actor_counts_and_env_blocks() -> None:
     assert n_actors_for(cfg, cluster_cpus=16, nodes=3) == 3
     assert n_actors_for(cfg, cluster_cpus=16, nodes=8) == 4  # at most one actor per env
     with pytest.raises(ConfigError, match="exceeds env.n_envs"):
-        n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=5)), 16)
+        n_actors_for(dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, ray_actors=5)), 16)
     with pytest.raises(ConfigError, match="has 2 CPUs"):
-        n_actors_for(dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, ray_actors=3)), 2)
-    # env.n_workers is shared among the actors; a share below 2 steps in the actor itself.
-    wide = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, n_envs=8, n_workers=8))
+        n_actors_for(dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, ray_actors=3)), 2)
+    # launch.n_workers is shared among the actors; a share below 2 steps in the actor itself.
+    wide = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, n_envs=8),
+                               launch=dataclasses.replace(cfg.launch, n_workers=8))
     assert [workers_per_actor(wide, n) for n in (1, 2, 4, 8)] == [8, 4, 2, 0]
-    assert n_actors_for(dataclasses.replace(wide, env=dataclasses.replace(wide.env, ray_actors=2)),
-                        8) == 2
+    two = dataclasses.replace(wide, launch=dataclasses.replace(wide.launch, ray_actors=2))
+    assert n_actors_for(two, 8) == 2
     with pytest.raises(ConfigError, match="of 4 CPU"):
-        n_actors_for(dataclasses.replace(wide, env=dataclasses.replace(wide.env, ray_actors=2)), 6)
+        n_actors_for(two, 6)
     assert env_blocks(5, 2) == [(0, 3), (3, 5)]
     with pytest.raises(ValueError):
         env_blocks(2, 3)

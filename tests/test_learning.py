@@ -73,12 +73,13 @@ def test_task_inference_solves_the_goal_bandit(tmp_path, variant):
     base = preset("smoke")
     cfg = dataclasses.replace(
         base, variant=variant, seed=1,
-        env=EnvConfig(benchmark="smoke", horizon=H, n_roll=2, n_envs=n_envs, n_workers=0,
+        env=EnvConfig(benchmark="smoke", horizon=H, n_roll=2, n_envs=n_envs,
                       instances_per_category=n_envs),
         ppo=PPOConfig(lr=3e-3, epochs=4, minibatches=2, entropy_coef=0.0, gae_lambda=0.9),
         vae=dataclasses.replace(base.vae, buffer_meta_episodes=64, batch_meta_episodes=32,
                                 elbo_timesteps=9, decode_timesteps=8, lr=3e-3),
-        train=TrainConfig(total_env_steps=n_envs * 2 * H * 150, checkpoint_every=10_000),
+        train=TrainConfig(total_env_steps=n_envs * 2 * H * 150),
+        launch=dataclasses.replace(base.launch, n_workers=0, checkpoint_every=10_000),
     )
     trainer = Trainer(cfg, tmp_path / variant, quiet=True, benchmark=bandit_benchmark(n_envs),
                       sampler=GoalBandit(n_envs, H, 2))

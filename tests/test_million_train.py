@@ -29,11 +29,12 @@ def rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def smoke(iterations: int, goal: bool = False, **train) -> object:
+def smoke(iterations: int, goal: bool = False, **launch) -> object:
     cfg = preset("smoke")
     return dataclasses.replace(
         cfg, variant="million", million=MillionConfig(goal_in_instruction=goal),
-        train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter, **train))
+        train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter),
+        launch=dataclasses.replace(cfg.launch, **launch))
 
 
 @pytest.mark.parametrize("goal", [True, False], ids=["goal-given", "goal-hidden"])
@@ -99,5 +100,5 @@ def test_the_config_refuses_what_million_cannot_run() -> None:
     with pytest.raises(ConfigError, match="multiple of million.action_repeat"):
         validate(dataclasses.replace(base, env=dataclasses.replace(base.env, horizon=41)))
     with pytest.raises(ConfigError, match="ray"):
-        validate(dataclasses.replace(base, env=dataclasses.replace(base.env, backend="ray")))
+        validate(dataclasses.replace(base, launch=dataclasses.replace(base.launch, backend="ray")))
     assert validate(base).goal_given is False

@@ -55,7 +55,7 @@ def train_case(case: str, out: Path, changes: tuple[str, ...] = ()) -> Path:
             cfg.train, total_env_steps=3 * cfg.steps_per_iter))
     else:
         raise ValueError(f"unknown reference case {case!r} (one of {', '.join(CASES)})")
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, update_threads=1))
+    cfg = dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, update_threads=1))
     cfg = with_fields(cfg, dict(change.split("=", 1) for change in changes))
     Trainer(cfg, out, quiet=True).run()
     return out

@@ -49,10 +49,10 @@ def untimed(path: Path) -> list[dict[str, str]]:
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows(path)]
 
 
-def smoke(iterations: int, **train) -> object:
+def smoke(iterations: int, **launch) -> object:
     cfg = preset("smoke")
-    return dataclasses.replace(cfg, train=TrainConfig(
-        total_env_steps=iterations * cfg.steps_per_iter, **train))
+    return dataclasses.replace(cfg, train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter),
+                               launch=dataclasses.replace(cfg.launch, **launch))
 
 
 def one_line(text: str) -> str:
@@ -83,7 +83,7 @@ def edit_json(file: Path, edit) -> None:
 def test_diverging_run_stops_in_one_line_and_keeps_its_checkpoint_finite(tmp_path):
     out = tmp_path / "run"
     proc = cfohlr("train", "--preset", "smoke", "--ppo.lr", "1e6", "--vae.lr", "1e6", "--out", str(out),
-                  "--quiet", "--train.checkpoint-every", "1", "--train.total-env-steps", "3200")
+                  "--quiet", "--launch.checkpoint-every", "1", "--train.total-env-steps", "3200")
     assert proc.returncode == 1
     line = one_line(proc.stderr)
     assert "diverged at iteration" in line and "not finite" in line, line
@@ -209,7 +209,7 @@ def test_two_default_ml1_runs_are_bit_identical(tmp_path):
     decoder's gather backward (index_put_ with accumulate) added in thread order."""
     cfg = preset("ml1")
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, total_env_steps=10_000))
-    assert cfg.train.update_threads == 0
+    assert cfg.launch.update_threads == 0
     for name in ("a", "b"):
         Trainer(cfg, tmp_path / name, quiet=True).run()
     assert untimed(tmp_path / "a" / "progress.csv") == untimed(tmp_path / "b" / "progress.csv")
@@ -303,12 +303,13 @@ def test_resume_state_files_are_checksummed_too(tmp_path):
 
 # ---------------------------------------------------------------- bad values
 BAD_VALUES = [
-    (["--train.checkpoint-every", "0"], "train.checkpoint_every"),
+    (["--launch.checkpoint-every", "0"], "launch.checkpoint_every"),
     (["--env.n-envs", "0"], "env.n_envs"),
     (["--env.horizon", "0"], "env.horizon"),
     (["--env.horizon", "501"], "env.horizon"),
     (["--seed", "-1"], "seed"),
-    (["--device", "nonsense"], "device"),
+    (["--launch.device", "nonsense"], "launch.device"),
+    (["--device", "nonsense"], "launch.device"),  # the old flag, an alias
     (["--ppo.lr", "nan"], "ppo.lr"),
     (["--vae.lr", "inf"], "vae.lr"),
     (["--ppo.lr", "0"], "ppo.lr"),

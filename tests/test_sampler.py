@@ -12,7 +12,7 @@ import pytest
 from metaworld.policies import SawyerReachV3Policy
 from metaworld.types import Task
 
-from cfohlr.config import EnvConfig
+from cfohlr.config import EnvConfig, LaunchConfig
 from cfohlr.rollout import ScriptedPolicy, run_meta_episodes
 from cfohlr.tasks import (
     MetaEpisodeStats,
@@ -298,12 +298,13 @@ def test_argument_errors(reach):
 
 
 def test_from_config():
-    cfg = EnvConfig(benchmark="smoke", horizon=40, n_roll=2, n_envs=3, n_workers=0)
-    with Sampler.from_config(cfg, seed=0) as s:
+    cfg = EnvConfig(benchmark="smoke", horizon=40, n_roll=2, n_envs=3)
+    launch = LaunchConfig(n_workers=0)
+    with Sampler.from_config(cfg, launch, seed=0) as s:
         assert (s.n_envs, s.n_workers, s.horizon, s.n_roll) == (3, 0, 40, 2)
         assert s.meta_episode_len == 80
         assert not s.goal_observable
-    with Sampler.from_config(cfg, seed=0, goal_observable=True) as s:
+    with Sampler.from_config(cfg, launch, seed=0, goal_observable=True) as s:
         assert s.goal_observable
 
 
@@ -314,10 +315,10 @@ def test_for_run_seeds_by_the_run_and_shows_the_goal_only_with_the_oracle():
     from cfohlr.experimental import oracle
 
     cfg = dataclasses.replace(preset("smoke"), seed=5)
-    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, n_workers=0))
+    cfg = dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, n_workers=0))
     with Sampler.for_run(cfg) as s:
-        assert (s.n_envs, s.horizon, s.seed, s.goal_observable) == (
-            cfg.env.n_envs, cfg.env.horizon, 5, False)
+        assert (s.n_envs, s.n_workers, s.horizon, s.seed, s.goal_observable) == (
+            cfg.env.n_envs, 0, cfg.env.horizon, 5, False)
     on = dataclasses.replace(cfg, experimental=dataclasses.replace(
         cfg.experimental, oracle=oracle.Settings(goal_observable=True)))
     with Sampler.for_run(on) as s:

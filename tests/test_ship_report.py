@@ -31,7 +31,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = preset("smoke")
     cfg = dataclasses.replace(base, variant="varibad",
                               env=dataclasses.replace(base.env, horizon=H),
-                              train=TrainConfig(total_env_steps=3 * 4 * 2 * H, checkpoint_every=2))
+                              train=TrainConfig(total_env_steps=3 * 4 * 2 * H),
+                              launch=dataclasses.replace(base.launch, checkpoint_every=2))
     out = tmp_path_factory.mktemp("run") / "smoke-varibad-s0"
     Trainer(cfg, out, quiet=True).run()
     return out
@@ -331,15 +332,63 @@ def test_report_keeps_an_oracle_apart_and_says_what_it_measures(shipped: Path, t
     assert "| varibad | 1 | test | 45.0 | 90.0 | 90.0 |" in shown
 
 
-def test_every_launch_field_is_a_config_field() -> None:
-    """The one list of launch fields (config.LAUNCH_FIELDS) names fields that exist, so the
-    report and --resume cannot silently treat a renamed one as a setting."""
-    from cfohlr.config import LAUNCH_FIELDS, Config, to_dict
+def _launch_changes() -> dict[str, object]:
+    """Another value for every launch field (cfohlr.config.LaunchConfig)."""
+    from cfohlr.config import LaunchConfig
 
-    fields = to_dict(Config())
-    for name in LAUNCH_FIELDS:
-        section, _, key = name.partition(".")
-        assert (key in fields[section]) if key else (section in fields), name
+    other: dict[str, object] = {"device": "cuda", "backend": "ray"}
+    return {f.name: other[f.name] if f.name in other else getattr(LaunchConfig(), f.name) + 3
+            for f in dataclasses.fields(LaunchConfig)}
+
+
+def test_every_launch_field_is_free_on_resume() -> None:
+    """The launch section (cfohlr.config.LaunchConfig) may change on --resume, each field and all
+    of them together; a field of the method may not."""
+    from cfohlr.config import Config
+    from cfohlr.run_folder import RunFolderError, resume_changes
+
+    saved = Config()
+    changes = _launch_changes()
+    for name, value in changes.items():
+        moved = dataclasses.replace(saved, launch=dataclasses.replace(saved.launch, **{name: value}))
+        assert resume_changes(saved, moved) == [f"launch.{name}"]
+    every = dataclasses.replace(saved, launch=dataclasses.replace(saved.launch, **changes))
+    assert sorted(resume_changes(saved, every)) == sorted(f"launch.{n}" for n in changes)
+    with pytest.raises(RunFolderError, match="env.n_envs"):
+        resume_changes(saved, dataclasses.replace(every, env=dataclasses.replace(saved.env, n_envs=3)))
+
+
+def test_the_launch_section_is_never_a_setting_of_the_report_or_the_card(shipped: Path,
+                                                                           tmp_path: Path) -> None:
+    """Checkpoints launched differently in every launch field (today's layout, or an older
+    config.json's with the fields where they were) are one setting in the report, and a card
+    reads no launch field (its device row is meta.json's, where the run trained)."""
+    from cfohlr.config_migration import LAUNCH_MOVED
+
+    base = tmp_path / "checkpoints"
+    fake_copy(shipped, base / "v0", "varibad", 0, 0.2)
+    fake_copy(shipped, base / "v1", "varibad", 1, 0.3)
+    fake_copy(shipped, base / "v2", "varibad", 2, 0.4)
+    changes = _launch_changes()
+    config = json.loads((base / "v1" / "config.json").read_text())
+    config["launch"] |= changes
+    (base / "v1" / "config.json").write_text(json.dumps(config))
+    older = json.loads((base / "v2" / "config.json").read_text())
+    launch = older.pop("launch")  # the layout before the launch section
+    for old, new in LAUNCH_MOVED.items():
+        section, _, name = old.rpartition(".")
+        (older[section] if section else older)[name] = changes[new]
+    (base / "v2" / "config.json").write_text(json.dumps(older))
+    text, _ = report.build_report(base, tmp_path / "results.md")
+    assert "not all trained with the same settings" not in text and "launch." not in text
+    assert set(launch) == set(changes)
+
+    ck = ckpt_io.load(shipped)
+    rep = read_eval(shipped)
+    kw = {"name": "x", "machine": "m", "eval_command": "c"}
+    other = dataclasses.replace(ck.cfg, launch=dataclasses.replace(ck.cfg.launch, **changes))
+    assert (ship.write_card(dataclasses.replace(ck, cfg=other), rep, shipped, **kw)
+            == ship.write_card(ck, rep, shipped, **kw))
 
 
 def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tmp_path: Path) -> None:
@@ -351,14 +400,14 @@ def test_report_names_settings_that_differ_between_checkpoints(shipped: Path, tm
     changed = base / "c0" / "config.json"
     config = json.loads(changed.read_text())
     config["ppo"]["anneal_lr"] = True
-    config["train"]["update_threads"] = 7  # how it was launched: not a setting
+    config["launch"]["update_threads"] = 7  # how it was launched: not a setting
     changed.write_text(json.dumps(config))
     text, _ = report.build_report(base, tmp_path / "results.md")
     assert ("not all trained with the same settings, so their differences are not the variants' "
             "alone: ppo.anneal_lr (c0: true, v0: false).") in text
     assert "update_threads" not in text
     older = json.loads((base / "v0" / "config.json").read_text())
-    del older["vae"]["grad_clip"], older["env"]["backend"]  # saved before these existed
+    del older["vae"]["grad_clip"], older["launch"]  # saved before these existed
     (base / "v0" / "config.json").write_text(json.dumps(older))
     config["ppo"]["anneal_lr"] = False
     changed.write_text(json.dumps(config))

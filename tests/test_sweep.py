@@ -86,9 +86,14 @@ def test_trial_command_is_cfohlr_train(one_iteration: Trial) -> None:
     assert cmd[:4] == [sys.executable, "-m", "cfohlr", "train"]
     text = " ".join(cmd)
     assert f"--out {one_iteration.out} --quiet --resume --variant varibad --seed 0" in text
-    assert "--train.total-env-steps 640 --train.update-threads 3 --env.horizon 10" in text
-    own = trial_command(one_iteration, "new", 640, 3, ["--train.update-threads", "1"])
-    assert "--resume" not in own and own.count("--train.update-threads") == 1
+    assert "--train.total-env-steps 640 --launch.update-threads 3 --env.horizon 10" in text
+    for spelling in ("--launch.update-threads", "--launch.update_threads", "--train.update-threads",
+                     "--train.update_threads"):  # today's flag or an old alias: the trial's own
+        own = trial_command(one_iteration, "new", 640, 3, [spelling, "1"])
+        assert "--resume" not in own and own[-2:] == [spelling, "1"]
+        assert not any("update" in a for a in own[:-2]), own
+        own = trial_command(one_iteration, "new", 640, 3, [f"{spelling}=1"])
+        assert not any("update" in a for a in own[:-1]), own
 
 
 def test_progress_table_shows_steps_success_and_host(one_iteration: Trial) -> None:
@@ -128,7 +133,7 @@ def _sweep(out: Path) -> list[str]:
     return [sys.executable, "-m", "cfohlr", "sweep", "--variants", "varibad", "no_c2f", "--seeds",
             "0", "1", "--preset", "smoke", "--budget", str(BUDGET), "--out", str(out),
             "--cpus-per-trial", "1", "--poll", "0.5", "--", "--env.horizon", str(H),
-            "--train.checkpoint-every", "1"]
+            "--launch.checkpoint-every", "1"]
 
 
 BUDGET = 6 * STEPS_PER_ITER

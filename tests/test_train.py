@@ -28,10 +28,11 @@ def rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def smoke(iterations: int, **train):
+def smoke(iterations: int, **launch):
     cfg = preset("smoke")
     steps = iterations * cfg.steps_per_iter
-    return dataclasses.replace(cfg, train=TrainConfig(total_env_steps=steps, **train))
+    return dataclasses.replace(cfg, train=TrainConfig(total_env_steps=steps),
+                               launch=dataclasses.replace(cfg.launch, **launch))
 
 
 def test_cli_smoke_run_writes_a_loadable_checkpoint(tmp_path):
@@ -52,9 +53,9 @@ def test_cli_smoke_run_writes_a_loadable_checkpoint(tmp_path):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.parametrize("variant", ["cfohlr", "varibad"])
 def test_smoke_trains_on_cuda_with_the_envs_on_cpu(tmp_path, variant):
-    """--device cuda: acting and both updates on the GPU, the sampler's envs on CPU workers,
+    """--launch.device cuda: acting and both updates on the GPU, the sampler's envs on CPU workers,
     storage on the CPU; the checkpoint loads on the CPU and acts there."""
-    cfg = dataclasses.replace(smoke(2), variant=variant, device="cuda")
+    cfg = dataclasses.replace(smoke(2, device="cuda"), variant=variant)
     Trainer(cfg, tmp_path / "run", quiet=True).run()
     for row in rows(tmp_path / "run" / "progress.csv"):
         assert all(math.isfinite(float(v)) for k, v in row.items() if k.startswith(("vae/", "ppo/")))
@@ -118,7 +119,7 @@ def test_resume_after_kill_matches_an_uninterrupted_run(tmp_path):
     out = tmp_path / "killed"
     steps = str(n_iter * preset("smoke").steps_per_iter)
     proc = subprocess.Popen(CLI + ["train", "--preset", "smoke", "--out", str(out), "--quiet",
-                                   "--train.total-env-steps", steps, "--train.checkpoint-every", "2"],
+                                   "--train.total-env-steps", steps, "--launch.checkpoint-every", "2"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for(out / "checkpoint" / "meta.json")
     os.kill(proc.pid, signal.SIGKILL)
@@ -180,7 +181,8 @@ def test_annealed_learning_rate_falls_linearly_with_env_steps(tmp_path):
     n_iter = 3
     total = n_iter * base.steps_per_iter
     cfg = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, anneal_lr=True),
-                              train=TrainConfig(total_env_steps=total, checkpoint_every=1))
+                              train=TrainConfig(total_env_steps=total),
+                              launch=dataclasses.replace(base.launch, checkpoint_every=1))
     trainer = Trainer(cfg, tmp_path / "run", quiet=True)
     trainer.run()
     progress = rows(tmp_path / "run" / "progress.csv")

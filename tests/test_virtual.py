@@ -18,6 +18,7 @@ from cfohlr.algo.vae_update import dispersion_loss, occupancy_coefficients, occu
 from cfohlr.config import (
     ConfigError,
     EnvConfig,
+    LaunchConfig,
     ModelConfig,
     TrainConfig,
     VirtualConfig,
@@ -29,13 +30,14 @@ from cfohlr.train import Trainer
 
 
 def smoke(variant: str, iterations: int, virtual_cfg: VirtualConfig | None = None,
-          n_components: int = 0, **train) -> object:
+          n_components: int = 0, **launch) -> object:
     cfg = preset("smoke")
     virtual_cfg = virtual_cfg or VirtualConfig()
     return dataclasses.replace(
         cfg, variant=variant, virtual=virtual_cfg,
         model=dataclasses.replace(cfg.model, n_components=n_components),
-        train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter, **train))
+        train=TrainConfig(total_env_steps=iterations * cfg.steps_per_iter),
+        launch=dataclasses.replace(cfg.launch, **launch))
 
 
 # ------------------------------------------------------------------ SDVT's losses
@@ -238,8 +240,8 @@ def test_a_resumed_virtual_run_is_bit_identical(tmp_path, variant):
     ({"variant": "varibad", "virtual": VirtualConfig(ratio=0.5)}, "only sdvt and ldm"),
     ({"variant": "sdvt", "virtual": VirtualConfig(beta=2.0)}, "ldm's setting"),
     ({"variant": "ldm", "virtual": VirtualConfig(schedule="budget")}, "sdvt's setting"),
-    ({"variant": "ldm", "env": EnvConfig(benchmark="smoke", n_envs=1, n_workers=0)}, "at least 2"),
-    ({"variant": "sdvt", "env": EnvConfig(backend="ray")}, "local collector"),
+    ({"variant": "ldm", "env": EnvConfig(benchmark="smoke", n_envs=1)}, "at least 2"),
+    ({"variant": "sdvt", "launch": LaunchConfig(backend="ray")}, "local collector"),
     ({"variant": "sdvt", "virtual": VirtualConfig(ratio=1.5)}, "virtual.ratio"),
     ({"variant": "ldm", "virtual": VirtualConfig(ratio=0.0)}, "varibad is ldm with none"),
 ])

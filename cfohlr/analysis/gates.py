@@ -155,7 +155,7 @@ def instruction_gates(checkpoint: str | Path | ckpt_io.Checkpoint, texts: Sequen
         raise InstructionError("no instructions given")
     emb, clean, notes = embed(ck, texts, encoder, labels)
     with torch_threads_set(1), torch.no_grad():
-        alpha = ck.agent.gate_weights(emb.to(ck.cfg.device)).cpu().numpy().astype(np.float32)
+        alpha = ck.agent.gate_weights(emb.to(ck.cfg.launch.device)).cpu().numpy().astype(np.float32)
     names = list(labels) if labels is not None else [f"text {i}" for i in range(len(texts))]
     return GateTable(names, clean, alpha, notes)
 

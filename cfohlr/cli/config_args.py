@@ -144,7 +144,8 @@ def _hook(flags: Sequence[str]) -> Iterator[None]:
 
 
 def parse_config(default: Config, args: Sequence[str], prog: str) -> Config:
-    """Config `default` with the fields given in args (`--section.field VALUE`, tyro syntax).
+    """Config `default` with the fields given in args (`--section.field VALUE`, tyro syntax; the
+    launch fields' old flags, `--device` or `--env.n-workers`, are aliases of `--launch.*`).
 
     A value tyro cannot parse raises ArgumentsError with one line (`--env.n-envs: invalid
     literal for int() with base 10: 'abc' (expects INT)`); `--help` prints the fields and exits
@@ -153,7 +154,9 @@ def parse_config(default: Config, args: Sequence[str], prog: str) -> Config:
     import tyro
 
     from cfohlr.config import Config
+    from cfohlr.config_migration import upgrade_flags
 
+    args = upgrade_flags(args)
     captured = io.StringIO()
     try:
         # tyro writes its box to stderr; kept here so only our line reaches the user.

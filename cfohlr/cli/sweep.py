@@ -33,10 +33,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--budget", type=int, required=True, help="env steps per trial")
     parser.add_argument("--out", default="runs", help="folder of the run folders (default runs/)")
     parser.add_argument("--cpus-per-trial", type=int, default=None,
-                        help="CPUs Ray reserves per trial (default: the preset's env.n_workers, "
+                        help="CPUs Ray reserves per trial (default: the preset's launch.n_workers, "
                              "at least 1); also the trainer's update threads")
     parser.add_argument("--gpus-per-trial", type=float, default=0.0,
-                        help="GPUs per trial, fractions allowed (default 0; add -- --device cuda)")
+                        help="GPUs per trial, fractions allowed (default 0; add -- --launch.device cuda)")
     parser.add_argument("--poll", type=float, default=2.0, help="seconds between progress updates")
     return parser
 

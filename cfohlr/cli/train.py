@@ -22,13 +22,13 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="cfohlr train", add_help=False,
         description="Train CFOHLR or an ablation. Any Config field can be set after these options "
-                    "(--variant, --seed, --device, --env.n-envs, --train.total-env-steps, ...).")
+                    "(--variant, --seed, --env.n-envs, --train.total-env-steps, --launch.device, ...).")
     parser.add_argument("--preset", default="ml10", choices=list(PRESETS),
                         help="named config to start from (default ml10)")
     parser.add_argument("--out", default=None, help="run folder (default runs/PRESET-VARIANT-sSEED)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its last checkpoint (its saved config "
-                             "is the default; only train.* and --device may change)")
+                             "is the default; only train.* and launch.* may change)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("-h", "--help", action="store_true")
     known, rest = parser.parse_known_args(argv)

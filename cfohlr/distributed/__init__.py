@@ -1,4 +1,4 @@
-"""Beyond one machine: the Ray rollout backend (`--env.backend ray`, docs/distributed.md).
+"""Beyond one machine: the Ray rollout backend (`--launch.backend ray`, docs/distributed.md).
 
 `open_collector` starts (or joins) Ray and places rollout actors, each owning a contiguous group
 of the iteration's n_envs envs and a copy of the acting agent; `RayCollector.collect` broadcasts

@@ -196,7 +196,7 @@ class RolloutWorker:
         of cfg.env.n_envs this actor steps; seed: its envs'; n_workers: its sampler processes."""
         self.lo, n_envs, self.n_batch = block[0], block[1] - block[0], cfg.env.n_envs
         torch.set_num_threads(1)  # the actor acts on one thread; its CPUs step envs
-        cpu_cfg = dataclasses.replace(cfg, device="cpu")
+        cpu_cfg = dataclasses.replace(cfg, launch=dataclasses.replace(cfg.launch, device="cpu"))
         self.agent, self.obs_rms, _ = build_modules(cpu_cfg, sizes["obs_dim"], sizes["act_dim"],
                                                     sizes["instr_dim"], sizes["n_components"])
         self.sampler = Sampler(n_envs, n_workers, cfg.env.horizon, cfg.env.n_roll, seed,
@@ -378,34 +378,34 @@ def _failed(ray: Any, ref: Any) -> bool:
 
 
 def workers_per_actor(cfg: Config, n_actors: int) -> int:
-    """Sampler processes of each actor: env.n_workers shared among the actors (at most one per
+    """Sampler processes of each actor: launch.n_workers shared among the actors (at most one per
     env); a share below 2 steps in the actor's own process (0): one worker would only add a pipe
     to the stepping the actor could do itself."""
-    share = min(cfg.env.n_workers // n_actors, cfg.env.n_envs // n_actors)
+    share = min(cfg.launch.n_workers // n_actors, cfg.env.n_envs // n_actors)
     return share if share >= 2 else 0
 
 
 def n_actors_for(cfg: Config, cluster_cpus: int, nodes: int = 1) -> int:
-    """env.ray_actors, or (0) one per node of the cluster, at most n_envs (an actor then steps
-    its share of env.n_workers in sampler processes of its own: the faster layout, measured in
+    """launch.ray_actors, or (0) one per node of the cluster, at most n_envs (an actor then steps
+    its share of launch.n_workers in sampler processes of its own: the faster layout, measured in
     docs/distributed.md); ConfigError when the asked number exceeds n_envs or the actors' CPUs
     (max(1, workers_per_actor) each) exceed the cluster's."""
-    asked, n_envs = cfg.env.ray_actors, cfg.env.n_envs
+    asked, n_envs = cfg.launch.ray_actors, cfg.env.n_envs
     if asked > n_envs:
-        raise ConfigError(f"env.ray_actors = {asked} exceeds env.n_envs = {n_envs}: each actor "
+        raise ConfigError(f"launch.ray_actors = {asked} exceeds env.n_envs = {n_envs}: each actor "
                           "needs at least one env")
     n = asked or max(1, min(n_envs, nodes))
     cpus = max(1, workers_per_actor(cfg, n))
     if n * cpus > cluster_cpus:
-        raise ConfigError(f"env.ray_actors = {n} of {cpus} CPU(s) each, but the Ray cluster has "
-                          f"{cluster_cpus} CPUs (fewer actors or env.n_workers, or more nodes)")
+        raise ConfigError(f"launch.ray_actors = {n} of {cpus} CPU(s) each, but the Ray cluster has "
+                          f"{cluster_cpus} CPUs (fewer actors or launch.n_workers, or more nodes)")
     return n
 
 
 def open_collector(cfg: Config, obs_dim: int, act_dim: int, instr_dim: int, n_components: int
                    ) -> RayCollector:
     """Start or join Ray (init_ray) and place the rollout actors for cfg.env (n_envs envs in
-    env.ray_actors groups). Raises RayMissing when Ray is not installed, ConfigError when the
+    launch.ray_actors groups). Raises RayMissing when Ray is not installed, ConfigError when the
     cluster cannot hold the actors."""
     ray = import_ray()
     owns = init_ray()

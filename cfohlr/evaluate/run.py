@@ -188,7 +188,7 @@ def assemble_report(ck: ckpt_io.Checkpoint, plan: EvaluationPlan, run: Evaluatio
                      "classes": plan.classes,
                      "n_envs": run.layout[0] if run.layout else n_envs,
                      "n_workers": run.layout[1] if run.layout else n_workers,
-                     "device": str(ck.cfg.device),
+                     "device": str(ck.cfg.launch.device),
                      "command": command},
         "splits": run.splits,
         "episodes": run.episodes,

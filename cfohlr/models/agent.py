@@ -52,7 +52,7 @@ class Agent(nn.Module):
     cfohlr / no_hlc: coarse experts gated by the instruction + hypernetwork fine head.
     no_c2f / varibad / gmvae: one MLP policy on [s, feat] (instr ignored).
     varibad needs n_components = 1 (Gaussian latent, prior N(0, I)).
-    Parameters are created on the CPU; move the agent with `.to(cfg.device)`.
+    Parameters are created on the CPU; move the agent with `.to(cfg.launch.device)`.
     """
 
     def __init__(self, cfg: Config, obs_dim: int, act_dim: int, instr_dim: int,

@@ -9,7 +9,6 @@ from collections.abc import Sequence
 from typing import Any
 
 from cfohlr import experimental, stats
-from cfohlr.config import LAUNCH_FIELDS
 from cfohlr.report.collect import Group, headline_split, variant_rank
 from cfohlr.report.formatting import pct
 from cfohlr.ship import million_goal_given
@@ -30,10 +29,11 @@ def _overlap(a: stats.Interval, b: stats.Interval) -> bool | None:
     return a.low <= b.high and b.low <= a.high
 
 
-# What a group is (its variant and seed) and how a run was launched, not what it learned from.
-# env.double_buffer (removed by issue 33; older config.json files still hold it) stays out too:
-# it ordered the envs' stepping (per-row results equal to ~1e-7), not the method.
-_NOT_A_SETTING = {"variant", "seed", *LAUNCH_FIELDS, "env.double_buffer"}
+# What a group is (its variant and seed) and how a run was launched (the whole launch section,
+# cfohlr.config.LaunchConfig), not what it learned from. env.double_buffer (removed by issue 33;
+# older config.json files still hold it) stays out too: it ordered the envs' stepping (per-row
+# results equal to ~1e-7), not the method.
+_NOT_A_SETTING = {"variant", "seed", "launch", "env.double_buffer"}
 # Config sections only some variants read (older config.json files lack them): compared among
 # those variants' checkpoints alone.
 _VARIANT_SECTIONS = {"million": {"million"}, "virtual": {"sdvt", "ldm"},
@@ -48,6 +48,8 @@ def setting_differences(groups: Sequence[Group]) -> dict[str, dict[str, Any]]:
     for g in groups:
         for m in g.members:
             for key, value in m.config.items():
+                if key in _NOT_A_SETTING:
+                    continue
                 if key in _VARIANT_SECTIONS and m.variant not in _VARIANT_SECTIONS[key]:
                     continue  # another variant's section: not read by this one
                 items = value.items() if isinstance(value, dict) else [(None, value)]

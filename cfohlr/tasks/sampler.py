@@ -40,7 +40,7 @@ from metaworld.types import Task
 from cfohlr.tasks import fast_quaternion
 
 if TYPE_CHECKING:
-    from cfohlr.config import Config, EnvConfig
+    from cfohlr.config import Config, EnvConfig, LaunchConfig
     from cfohlr.tasks.benchmarks import TaskSpec
 
 OBS_DIM = 39
@@ -380,19 +380,20 @@ class Sampler:
             self._start_workers(start_method)
 
     @classmethod
-    def from_config(cls, env: EnvConfig, seed: int, *, goal_observable: bool = False) -> Sampler:
-        """A sampler laid out as an EnvConfig says (n_envs, n_workers, horizon, n_roll);
-        goal_observable: the experimental oracle (cfohlr.experimental.oracle)."""
-        return cls(env.n_envs, env.n_workers, env.horizon, env.n_roll, seed,
+    def from_config(cls, env: EnvConfig, launch: LaunchConfig, seed: int, *,
+                    goal_observable: bool = False) -> Sampler:
+        """A sampler laid out as an EnvConfig (n_envs, horizon, n_roll) and a LaunchConfig
+        (n_workers) say; goal_observable: the experimental oracle (cfohlr.experimental.oracle)."""
+        return cls(env.n_envs, launch.n_workers, env.horizon, env.n_roll, seed,
                    goal_observable=goal_observable)
 
     @classmethod
     def for_run(cls, cfg: Config) -> Sampler:
-        """The sampler a training run's config implies: cfg.env's layout, seeded by cfg.seed,
-        with goal-observable envs when the experimental oracle is on."""
+        """The sampler a training run's config implies: cfg.env's layout with cfg.launch's
+        workers, seeded by cfg.seed, with goal-observable envs when the experimental oracle is on."""
         from cfohlr import experimental
 
-        return cls.from_config(cfg.env, cfg.seed,
+        return cls.from_config(cfg.env, cfg.launch, cfg.seed,
                                goal_observable=experimental.goal_observable(cfg.experimental))
 
     def _start_workers(self, start_method: str) -> None:
@@ -662,7 +663,7 @@ def open_sampler(cfg: Config, n_tasks: int, *, n_envs: int | None = None,
     B = max(1, min(n_envs or cfg.env.n_envs, n_tasks))
     if n_workers is None:
         # Forkserver workers cost ~1 s to start: not worth it for a handful of envs.
-        n_workers = cfg.env.n_workers if B >= 4 else 0
+        n_workers = cfg.launch.n_workers if B >= 4 else 0
     # Fewer envs per batch than tasks leaves envs idle in the last batch: balance the batches.
     B = math.ceil(n_tasks / math.ceil(n_tasks / B))
     if goal_observable is None:
