@@ -75,3 +75,43 @@ def test_the_lever_check_sees_a_lever_named():
     assert lever_mentions("agent.task_decoder.loss(z)\n", names)
     assert not lever_mentions('"""the task_decoder lever"""\nfrom cfohlr import experimental\n'
                               "experimental.vae_loss(a, b, c, d)\n", names)
+
+
+PAGE_CFOHLR_API = ("cfohlr.analysis", "cfohlr.config", "cfohlr.evaluate", "cfohlr.tasks")
+"""What a page may import of cfohlr: the data and figures it shows (analysis, evaluate), the
+task names and their errors (tasks), the presets and variants (config). Everything else of
+cfohlr reaches a page through workbench/."""
+
+
+def page_imports_beyond_the_api(source: str) -> list[str]:
+    """The cfohlr modules a page script imports outside PAGE_CFOHLR_API (function-level
+    imports included)."""
+    import ast
+
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                 else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
+                 else [])
+        for name in names:
+            if name.split(".")[0] == "cfohlr" and not any(
+                    name == api or name.startswith(api + ".") for api in PAGE_CFOHLR_API):
+                found.append(f"line {node.lineno}: {name}")
+    return found
+
+
+def test_pages_import_only_workbench_and_the_public_cfohlr_api():
+    """Issue 33: pages/ (not a package, so import-linter does not see it) imports cfohlr's
+    analysis, evaluate, tasks and config only; models, the trainer, checkpoints and the acting
+    loop reach a page through workbench/ (session, cached, recordings)."""
+    offenders = {p.name: found for p in sorted((ROOT / "pages").glob("*.py"))
+                 if (found := page_imports_beyond_the_api(p.read_text()))}
+    assert not offenders, offenders
+
+
+def test_the_page_check_sees_an_internal_import():
+    assert page_imports_beyond_the_api("from cfohlr.models.agent import Agent\n")
+    assert page_imports_beyond_the_api("def f():\n    import cfohlr.checkpoint\n")
+    assert not page_imports_beyond_the_api("from cfohlr.analysis import figures\n"
+                                           "from cfohlr.tasks import TaskSelectionError\n"
+                                           "from workbench import session\nimport streamlit\n")
