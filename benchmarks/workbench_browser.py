@@ -3,7 +3,9 @@ playwright, headless, software WebGL), on the repo's checkpoints/ (issue 36's ta
 timed once per round from the user's action to what the page shows:
 
     startup  `streamlit run workbench/app.py` started -> the health check answers (http_s) ->
-             the Overview's first plot is drawn (first_plot_s); the browser is already open
+             the Overview's title (title_s) -> its first plot is drawn (first_plot_s); the
+             browser is already open. Then the same for a bare app (bare_*: one title, one
+             three-point plotly chart): the floor that Streamlit and plotly.js set
     gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
     export   a PNG of the Overview's chart: the click -> the file downloaded
     replay   Record (nothing cached) -> the scene's frame on the page -> the arm drawn in it;
@@ -66,9 +68,11 @@ def _free_port() -> int:
 
 
 class Server:
-    """`streamlit run workbench/app.py` on a free loopback port; t0 is its start."""
+    """`streamlit run workbench/app.py` (or `script`) on a free loopback port; t0 is its
+    start."""
 
-    def __init__(self, log: Path, tree: Path = ROOT, roots: Path | None = None) -> None:
+    def __init__(self, log: Path, tree: Path = ROOT, roots: Path | None = None,
+                 script: str = "workbench/app.py") -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         # PYTHONPATH: the tree's own cfohlr and workbench, not the editable install's.
@@ -78,7 +82,7 @@ class Server:
         self._log = open(log, "wb")
         self.t0 = time.perf_counter()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "streamlit", "run", "workbench/app.py", "--server.address",
+            [sys.executable, "-m", "streamlit", "run", script, "--server.address",
              "127.0.0.1", "--server.port", str(self.port), "--server.headless", "true",
              "--browser.gatherUsageStats", "false"], cwd=tree, env=env, stdout=self._log,
             stderr=subprocess.STDOUT)
@@ -114,18 +118,38 @@ def _settled(page) -> None:
         " && !document.querySelector('[data-testid=\"stSkeleton\"]') }")
 
 
+BARE_APP = """import plotly.graph_objects as go
+import streamlit as st
+
+st.title("A bare Streamlit app")
+st.plotly_chart(go.Figure(go.Scatter(x=[0, 1, 2], y=[0.0, 0.5, 0.4])))
+"""
+"""The floor of the startup row: what Streamlit and plotly.js take for one title and one
+three-point chart, nothing of the workbench's."""
+
+
 def startup(browser, tmp: Path, tree: Path) -> dict[str, float]:
-    """One cold start: a new server, a new tab at the Overview."""
-    tab = browser.new_page(viewport={"width": 1440, "height": 1000})
-    server = Server(tmp / "streamlit-startup.log", tree)
-    try:
-        http = server.wait_healthy()
-        tab.goto(server.url + "/")
-        tab.wait_for_function(PLOT_DRAWN, timeout=300_000)
-        return {"http_s": http, "first_plot_s": time.perf_counter() - server.t0}
-    finally:
-        tab.close()
-        server.stop()
+    """One cold start: a new server, a new tab at the Overview (its title drawn, then its first
+    plot); then the same for BARE_APP, the floor any Streamlit page with a plotly chart has
+    on this machine."""
+    bare = tmp / "bare_app.py"
+    bare.write_text(BARE_APP)
+    out: dict[str, float] = {}
+    for name, script, heading in (("", "workbench/app.py", "CFOHLR workbench"),
+                                  ("bare_", str(bare), "A bare Streamlit app")):
+        tab = browser.new_page(viewport={"width": 1440, "height": 1000})
+        server = Server(tmp / f"streamlit-startup-{name or 'app'}.log", tree, script=script)
+        try:
+            out[f"{name}http_s"] = server.wait_healthy()
+            tab.goto(server.url + "/")
+            tab.get_by_role("heading", name=heading).first.wait_for(timeout=300_000)
+            out[f"{name}title_s"] = time.perf_counter() - server.t0
+            tab.wait_for_function(PLOT_DRAWN, timeout=300_000)
+            out[f"{name}first_plot_s"] = time.perf_counter() - server.t0
+        finally:
+            tab.close()
+            server.stop()
+    return out
 
 
 def gate_edits(tab, url: str, roots: Path, rounds: int) -> list[float]:

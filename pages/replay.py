@@ -178,7 +178,8 @@ def player() -> None:
                        f"{o['success']:.0f}, z_t = (" + ", ".join(f"{v:+.2f}" for v in o["z"])
                        + ")")
     n = scene.n_clients()
-    st.caption(f"{n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
+    status = controls.status + (f" at {scene.speed:g}x" if controls.playback == rp.PLAY else "")
+    st.caption(f"{status} · {n} viewer{'' if n == 1 else 's'} connected to the 3-D scene")
     playback.shown(controls)
     if playback.chart_behind():
         st.rerun(scope="app")

@@ -539,17 +539,55 @@ def _playback(page: sync_api.Page, value: str) -> None:
     group.get_by_role("radio", name=value, exact=True).click()
 
 
-def _record_and_play(page: sync_api.Page, past: int) -> None:
-    """On Replay: record (unless a recording is shown), play until the frame readout is past
-    `past`, then pause."""
-    if page.get_by_role("button", name="Record", exact=True).count():
-        page.get_by_role("button", name="Record", exact=True).click()
+def _status(page: sync_api.Page) -> str:
+    """Where playback stands as the server last drew it ("Playing at 0.25x", "Paused", "Paused
+    at the end"): the caption beside the viewers connected. The Play | Pause control shows a
+    click at once, in the browser; this says the server took it."""
+    return str(page.evaluate(
+        "() => { const c = [...document.querySelectorAll('[data-testid=\"stCaptionContainer\"]')]"
+        ".find(c => c.innerText.includes('connected to the 3-D scene'));"
+        " return c ? c.innerText.split(' · ')[0] : '' }"))
+
+
+def _wait_status(page: sync_api.Page, prefix: str) -> str:
+    page.wait_for_function(
+        "p => [...document.querySelectorAll('[data-testid=\"stCaptionContainer\"]')].some(c => "
+        "c.innerText.includes('connected to the 3-D scene') && c.innerText.startsWith(p))",
+        arg=prefix, timeout=60_000)
+    return _status(page)
+
+
+def _play_slowly_past(page: sync_api.Page, past: int) -> None:
+    """Play at the slowest speed (the smoke recording's 82 frames then take 11 s or more, so a
+    Pause can land before the end) until the frame readout is past `past`."""
+    speed = page.locator("[data-testid='stSlider']").filter(has_text="Speed")
+    speed.locator("input[type=range]").focus()
+    page.keyboard.press("Home")
+    _settled(page)
     _playback(page, "Play")
+    _wait_status(page, "Playing at 0.25x")
     page.wait_for_function(
         "n => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
         "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > n)",
         arg=past)
+
+
+def _pause(page: sync_api.Page) -> None:
+    """Click Pause and wait until the server has drawn the player paused; playback that ran on
+    to the end means the click was lost."""
     _playback(page, "Pause")
+    status = _wait_status(page, "Paused")
+    assert status == "Paused", f"after a click on Pause the page says {status!r}: lost click"
+
+
+def _record_and_play(page: sync_api.Page, past: int) -> None:
+    """On Replay: record (unless a recording is shown), play until the frame readout is past
+    `past`, then pause (and wait until the server has paused)."""
+    if page.get_by_role("button", name="Record", exact=True).count():
+        page.get_by_role("button", name="Record", exact=True).click()
+    page.get_by_text("connected to the 3-D scene").wait_for(timeout=150_000)
+    _play_slowly_past(page, past)
+    _pause(page)
 
 
 def _replay_renders(page: sync_api.Page, watch: Watch) -> None:
@@ -576,17 +614,14 @@ def test_replay_records_plays_and_survives_every_change(
     frame.locator("canvas").first.wait_for(state="visible")
     # The page reports the viewers connected to this session's viser server.
     page.get_by_text("1 viewer connected").wait_for()
-    _playback(page, "Play")
     # Playback runs in the workbench process; the page polls it: the frame shown moves on and
     # the seek slider follows it.
-    page.wait_for_function(
-        "() => [...document.querySelectorAll('[data-testid=\"stMetric\"]')].some(m => "
-        "m.innerText.startsWith('Frame') && parseInt(m.innerText.split('\\n').pop()) > 10)")
+    _play_slowly_past(page, 10)
     # The seek slider is redrawn as a new widget at each frame, so for a moment the old copy may
     # still be in the page beside the new one: read the newest.
     slider = page.locator("[data-testid='stSlider']").filter(has_text="Frame").last
     assert int(slider.locator("input[type=range]").input_value()) > 0
-    _playback(page, "Pause")
+    _pause(page)
     page.wait_for_timeout(1500)
     _settled(page)
     # Pause holds: the frame shown stays where it stopped (a lost click once kept it playing).
@@ -631,9 +666,10 @@ def test_a_replay_link_reopens_the_same_view(page: sync_api.Page, server: str) -
     _go(page, "replay")
     _record_and_play(page, past=5)
     page.wait_for_function("() => new URL(location.href).searchParams.get('frame')")
-    # Paused, the page and its URL come to name one frame and stay there. Under load the
-    # frame readout may trail the URL for a moment (once 12 against 24 after 1.5 s, with two
-    # test workers on two cores), so wait for them to agree before reading them.
+    # Paused (the server says so), the page and its URL come to name one frame and stay there.
+    # The readout and the URL are written by one run, but reach the browser in two messages, so
+    # wait for them to agree before reading them. (Before the server's "Paused" was waited
+    # for, a playing run's readout and URL once agreed at 20 and the paused frame came later.)
     page.wait_for_function(
         "() => { const m = [...document.querySelectorAll('[data-testid=\"stMetric\"]')]"
         ".find(m => m.innerText.startsWith('Frame')); const f = new URL(location.href)"

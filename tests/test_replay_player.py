@@ -204,6 +204,20 @@ def test_the_end_of_playback_stops_and_play_starts_over(page: Page) -> None:
     assert page.scene.playing and page.scene.frame == 0
 
 
+def test_the_status_says_what_the_server_took(page: Page) -> None:
+    """The caption beside the readout: a click on Pause that the server took reads "Paused",
+    playback that ran on to the last frame "Paused at the end"."""
+    assert page.controls.status == "Paused"
+    page.playback(rp.PLAY)
+    assert page.controls.status == "Playing"
+    page.wait(0.5)
+    page.playback(rp.PAUSE)
+    assert page.controls.status == "Paused" and page.controls.frame == 15
+    page.playback(rp.PLAY)
+    page.wait(3.0)
+    assert page.controls.status == "Paused at the end" and page.controls.frame == LAST
+
+
 def test_the_player_polls_slower_while_paused(page: Page) -> None:
     assert page.every == rp.PAUSED_EVERY
     runs = page.runs

@@ -193,6 +193,16 @@ class Controls:
     frame: int
     last: int
 
+    @property
+    def status(self) -> str:
+        """Where playback stands, as the page states it beside the readout: "Playing",
+        "Paused" or "Paused at the end". Drawn by the server in the same run as the readout,
+        so a reader (and the browser test) can tell a click the server has taken from one it
+        has not: the control itself shows the click at once, in the browser."""
+        if self.playback == PLAY:
+            return "Playing"
+        return "Paused at the end" if self.frame == self.last else "Paused"
+
 
 def write_url(params: MutableMapping[str, str], values: Mapping[str, str | None]) -> None:
     """Make the query parameters hold `values` (None: removed), each written only on change (a
