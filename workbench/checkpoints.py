@@ -106,10 +106,24 @@ def r2_test_success(path: Path) -> float | None:
 def is_goal_given(path: Path) -> bool:
     """True when the checkpoint's agent was given the hidden goal: the oracle (the goal in the
     observation) or Million's setting (the goal in its instruction)."""
+    from cfohlr.config_migration import CONFIG_FILE
+
+    folder = ckpt_io.resolve(path)
+    try:
+        stamp = (folder / CONFIG_FILE).stat().st_mtime_ns
+    except OSError:
+        return False
+    return _goal_given(str(folder), stamp)
+
+
+@lru_cache(maxsize=1024)
+def _goal_given(folder: str, stamp: int) -> bool:
+    # Cached by the config's mtime: the picker asks for every checkpoint on every run, and a
+    # config read (parsed into a Config) costs a few ms.
     from cfohlr.config_migration import ConfigFileError, read_config
 
     try:
-        return read_config(ckpt_io.resolve(path)).goal_given
+        return read_config(Path(folder)).goal_given
     except (OSError, ConfigFileError):
         return False
 

@@ -11,13 +11,15 @@ from __future__ import annotations
 import re
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import plotly.graph_objects as go
 import streamlit as st
 
 from cfohlr.analysis import export
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 MIME = {"png": "image/png", "svg": "image/svg+xml", "pdf": "application/pdf",
         "html": "text/html", "csv": "text/csv", "tex": "application/x-tex",
@@ -90,6 +92,8 @@ def chart(fig: go.Figure, name: str, key: str | None = None, **kwargs) -> None:
 def as_frame(rows: Any) -> pd.DataFrame:
     """A table as st.table takes it (a DataFrame, a list of row dicts, a dict of columns, or a
     flat {row: value} dict) as a DataFrame."""
+    import pandas as pd  # here: 0.3 s of import that would delay the Overview's first chart
+
     if isinstance(rows, pd.DataFrame):
         return rows
     if isinstance(rows, dict) and rows and not any(isinstance(v, dict) for v in rows.values()):
