@@ -8,12 +8,15 @@ timed once per round from the user's action to what the page shows:
              three-point plotly chart): the floor that Streamlit and plotly.js set
     gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
     export   a PNG of the Overview's chart: the click -> the file downloaded
-    replay   Record (nothing cached) -> the scene's frame on the page -> the arm drawn in it;
+    replay   arrival at the page's first view (shipped in views/) -> the arm drawn; Record
+             (another task, nothing cached) -> the scene's frame on the page -> the arm drawn in it;
              then the server's CPU share with the tab paused and playing, and how often a
              second the page's frame readout changes while playing (the scene's own label
              moves with the arm; the page's readout is the player's polling)
     latents  Latent space on a shipped ML10 checkpoint: arrival -> plot (its views/), then a
              cold request (test split) -> plot
+    viser    the 3-D scene alone in a new tab: one red box (the floor of viser's client in
+             software WebGL), then the reach recording's arm
 
     .venv/bin/python benchmarks/workbench_browser.py [--rows startup gates export] [--rounds 3]
         [--tree DIR ...] [--json FILE]
@@ -50,7 +53,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
                  "--disable-background-networking", "--use-angle=swiftshader",
                  "--enable-unsafe-swiftshader"]
-ROWS = ("startup", "gates", "export", "replay", "latents")
+ROWS = ("startup", "gates", "export", "replay", "latents", "viser")
 GATES_CHECKPOINT = "checkpoints/ml10-cfohlr-s0"
 """The checkpoints are copied to a temporary root; the URL names them by their copies' paths."""
 EDITS = ("open the drawer", "press the button from the top", "push the puck to the goal",
@@ -253,8 +256,21 @@ def replay_record(tab, url: str, roots: Path, rounds: int,
     """Record on the Replay page (a fresh copy of the checkpoint, so nothing is cached) ->
     the 3-D scene's frame is on the page (canvas_s) -> the arm is drawn in it (arm_s: red
     pixels over 0.5% of the frame's screenshot). With the server's pid, then replay_costs."""
-    out: dict[str, list[float]] = {"record_to_canvas_s": [], "record_to_arm_s": []}
+    out: dict[str, list[float]] = {"arrival_to_arm_s": [], "record_to_canvas_s": [],
+                                   "record_to_arm_s": []}
     for r in range(rounds):
+        # The page's first view, which the checkpoint ships in views/: no Record to press. The
+        # first round pays for the server's first torch and Meta-World imports.
+        t0 = time.perf_counter()
+        tab.goto(url + f"/?page=replay&checkpoint={roots / Path(REPLAY_CHECKPOINT).name}")
+        frame = tab.locator("iframe").first
+        record = tab.get_by_role("button", name="Record", exact=True)
+        frame.or_(record).first.wait_for(timeout=300_000)
+        if not record.count():  # a tree whose checkpoint ships no recording: nothing to time
+            end = time.perf_counter() + 300
+            while time.perf_counter() < end and _red_fraction(frame.screenshot()) <= 0.005:
+                tab.wait_for_timeout(250)
+            out["arrival_to_arm_s"].append(time.perf_counter() - t0)
         tab.goto(url + f"/?page=replay&checkpoint={roots / Path(REPLAY_CHECKPOINT).name}"
                  f"&split=test&task=reach-v3&instance={r + 1}")
         tab.get_by_role("heading", name="Replay").first.wait_for()
@@ -277,6 +293,50 @@ def replay_record(tab, url: str, roots: Path, rounds: int,
         if pid is not None:
             for k, v in replay_costs(tab, pid).items():
                 out.setdefault(k, []).append(v)
+    return out
+
+
+def _until_red(tab, timeout: float = 300.0) -> None:
+    """Wait until a screenshot of the tab shows the arm's red over 0.5% of it."""
+    end = time.perf_counter() + timeout
+    while time.perf_counter() < end and _red_fraction(tab.screenshot()) <= 0.005:
+        tab.wait_for_timeout(250)
+
+
+def viser_scenes(browser, tmp: Path, rounds: int) -> dict[str, list[float]]:
+    """The 3-D scene alone, opened in a new tab (no Streamlit): the floor, a ReplayScene (its
+    lights, no HDRI, no shadows) with one red box, until the box is drawn (floor_s); then the
+    same scene with the Sawyer reach recording loaded, until the arm is drawn (arm_s). Their
+    difference is what the recording's meshes cost; the floor is viser's client (its script,
+    the WebGL context and shaders in SwiftShader)."""
+    from cfohlr import checkpoint as ckpt_io
+    from workbench import recordings
+    from workbench.replay_scene import ReplayScene
+
+    ck_dir = tmp / "viser-ck"
+    shutil.copytree(ROOT / REPLAY_CHECKPOINT, ck_dir, ignore=shutil.ignore_patterns("cache"))
+    rec, _ = recordings.record(ckpt_io.load(ck_dir), recordings.ReplayRequest("test:reach-v3/0"))
+    out: dict[str, list[float]] = {"floor_s": [], "arm_s": []}
+    for _ in range(rounds):
+        for name in ("floor_s", "arm_s"):
+            scene = ReplayScene("127.0.0.1", _free_port())
+            if name == "floor_s":
+                scene.server.scene.add_box("/floor-box", color=(200, 30, 30),
+                                           dimensions=(0.4, 0.4, 0.4), position=(0.0, 0.0, 0.2))
+                scene.server.initial_camera.look_at = (0.0, 0.0, 0.2)  # as close as the arm's
+                scene.server.initial_camera.position = (1.1, -0.7, 0.7)
+            else:
+                scene.load(rec, key="bench")
+            tab = browser.new_page(viewport={"width": 900, "height": 460})
+            try:
+                t0 = time.perf_counter()
+                tab.goto(scene.url)
+                tab.locator("canvas").first.wait_for(timeout=300_000)
+                _until_red(tab)
+                out[name].append(time.perf_counter() - t0)
+            finally:
+                tab.close()
+                scene.close()
     return out
 
 
@@ -319,11 +379,13 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
     result: dict[str, object] = {}
     if "startup" in which:
         result["startup"] = {k: [v] for k, v in startup(browser, tmp, tree).items()}
+    if "viser" in which:
+        result["viser"] = viser_scenes(browser, tmp, rounds)
     if {"gates", "export", "replay", "latents"} & set(which):
         # Copies of the checkpoints the rows use, without their caches: nothing is recorded yet.
         roots = tmp / f"roots-{len(list(tmp.glob('roots-*')))}"
         for name in (GATES_CHECKPOINT, REPLAY_CHECKPOINT):
-            shutil.copytree(ROOT / name, roots / Path(name).name,
+            shutil.copytree(tree / name, roots / Path(name).name,
                             ignore=shutil.ignore_patterns("cache"))
         server = Server(tmp / "streamlit.log", tree, roots)
         try:

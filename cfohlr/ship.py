@@ -8,6 +8,9 @@ labelled for readers:
     card.md              the model card: what, how long, where, the evaluation table, the caveat
     views/latents-*.npz  with the latents: the workbench Latent space page's first view
                          (cfohlr.analysis.latents.DEFAULT_VIEW), so it shows on arrival
+    views/replay-*.npz   not made here: the Replay page's first recording, added to a shipped
+                         checkpoint by `python -m workbench.recordings CKPT` (1.6 MB for ML1
+                         reach, so only the default checkpoint carries one within the 50 MB)
 The resume state (optim.pt, vae_buffer.safetensors), latent caches and TensorBoard events are
 left out. The folder is assembled in a hidden sibling and renamed into place at the end, so a
 failed or interrupted ship leaves nothing half-written under --out.

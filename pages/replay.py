@@ -81,7 +81,7 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
     requests = [recordings.ReplayRequest(task, None, deterministic, int(horizon)), request] \
         if edited and pair else [request]
     try:
-        files = [recordings.cache_file(ck, r) for r in requests]
+        files = [recordings.stored_file(ck, r) for r in requests]
         recs = [cached.recording(f) for f in files]
         done = [r is not None for r in recs]
         button = rp.record_button(state, done)
@@ -92,11 +92,13 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
         todo = button.to_record(done, pressed)
         for i in todo:
             r = requests[i]
+            # Recorded anew into the cache; a shipped recording in views/ stays as it is.
+            files[i] = recordings.cache_file(ck, r)
             files[i].unlink(missing_ok=True)
             with busy, session.progress_box(f"Recording {r.task}"
                                             + (f" with: {r.instruction}" if r.instruction
                                                else "")) as progress:
-                recordings.record(ck, r, progress)
+                recordings.record(ck, r, progress, reuse=False)
         if todo:
             recs = [cached.recording(f) for f in files]
         rp.record_done(state)

@@ -64,8 +64,10 @@ def test_shipped_checkpoint_loads_and_is_labelled(folder: Path) -> None:
 def test_shipped_checkpoints_fit_in_50_mb() -> None:
     if not FOLDERS:
         pytest.skip(NONE_SHIPPED)
-    # checkpoints/*/cache/ (latents collected by the workbench) is git-ignored: not shipped.
-    files = [p for p in SHIPPED.rglob("*") if p.is_file() and "cache" not in p.relative_to(SHIPPED).parts]
+    # checkpoints/*/cache/ (latents and recordings made by the workbench) and */evals/ (its
+    # evaluations) are git-ignored: not shipped.
+    files = [p for p in SHIPPED.rglob("*") if p.is_file()
+             and not {"cache", "evals"} & set(p.relative_to(SHIPPED).parts)]
     total = sum(p.stat().st_size for p in files)
     assert total < MAX_TOTAL_BYTES, f"checkpoints/ holds {total / 1e6:.1f} MB, over 50 MB"
 

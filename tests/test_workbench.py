@@ -445,6 +445,35 @@ def test_replay_records_and_drives_the_viser_scene(with_checkpoint: Path) -> Non
     assert any(b.label == "Record again" for b in again.button)
 
 
+def test_a_shipped_recording_shows_on_arrival_and_record_again_keeps_it(
+        with_checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 36: the Replay page's first request, stored in views/ (`python -m
+    workbench.recordings CKPT`), is in the scene on arrival, without a press of Record; Record
+    again records into the cache and leaves the shipped file as it was."""
+    import shutil
+
+    from workbench import recordings
+
+    copy = tmp_path / "shipped" / with_checkpoint.name
+    shutil.copytree(with_checkpoint, copy, ignore=shutil.ignore_patterns("cache", "views"))
+    monkeypatch.setenv(checkpoints.ROOTS_ENV, str(copy.parent))
+    recordings.main([str(copy)])
+    ck = ckpt_io.load(copy, device="cpu")
+    request = recordings.default_request(ck)
+    shipped = recordings.view_file(ck, request)
+    assert shipped.exists() and not recordings.cache_file(ck, request).exists()
+    before = shipped.read_bytes()
+    at = app("replay")
+    no_exception(at)
+    shown = {k: at.query_params[k] for k in ("split", "task", "instance")}
+    assert f"{shown['split']}:{shown['task']}/{shown['instance']}" == request.task
+    assert scene_of(at).n_frames == 2 * (40 + 1)  # shown, not waiting for Record
+    button(at, "Record again").click().run()
+    no_exception(at)
+    assert recordings.cache_file(ck, request).exists() and shipped.read_bytes() == before
+    assert recordings.stored_file(ck, request) == recordings.cache_file(ck, request)
+
+
 def test_the_seek_slider_follows_playback(with_checkpoint: Path) -> None:
     at = app("replay")
     if any(b.label == "Record" for b in at.button):

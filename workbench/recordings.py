@@ -2,7 +2,9 @@
 
 `cfohlr.analysis.replay.record_episode` records a task under its own instruction and does not
 look for an earlier recording; this adds both (CHECKPOINT/cache/replay-<hash>.npz, keyed like the
-latent cache by the checkpoint's identity and the request).
+latent cache by the checkpoint's identity and the request). A shipped checkpoint may carry the
+page's first recording (default_request) under the same name in CHECKPOINT/views/ (ship_view;
+`python -m workbench.recordings CHECKPOINT`), read when the cache has none.
 """
 
 from __future__ import annotations
@@ -50,23 +52,64 @@ def cache_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
     return Path(ck.path) / latents.CACHE_DIR / f"replay-{latents.request_key(ck, key)}.npz"
 
 
+def view_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
+    """Where a shipped checkpoint carries this request's recording (CHECKPOINT/views/, beside
+    the latent view): read, never written by the page, never deleted."""
+    return Path(ck.path) / latents.VIEWS_DIR / cache_file(ck, request).name
+
+
+def stored_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
+    """The file this request's recording is read from: the cache's (a recording made here),
+    else the shipped one in views/, else the cache's, where Record will write it."""
+    cached, shipped = cache_file(ck, request), view_file(ck, request)
+    return shipped if shipped.exists() and not cached.exists() else cached
+
+
 def cached_recording(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> replay.Recording | None:
-    """The recording of this request if it is on disk (a torn or old file is dropped)."""
-    file = cache_file(ck, request)
-    if not file.exists():
-        return None
-    try:
-        return replay.load_recording(file)
-    except (ValueError, OSError, KeyError):
-        file.unlink(missing_ok=True)
-        return None
+    """The recording of this request if it is on disk (a torn or old cache file is dropped; a
+    shipped one that cannot be read is passed over)."""
+    for file in (cache_file(ck, request), view_file(ck, request)):
+        if not file.exists():
+            continue
+        try:
+            return replay.load_recording(file)
+        except (ValueError, OSError, KeyError):
+            if file.parent.name == latents.CACHE_DIR:
+                file.unlink(missing_ok=True)
+    return None
 
 
-def record(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | None = None
-           ) -> tuple[replay.Recording, Path]:
-    """Record the request's meta-episode (or load it from the cache); returns it and its file."""
+def default_request(ck: ckpt_io.Checkpoint) -> ReplayRequest:
+    """What the Replay page shows first (workbench.replay_player.select with nothing chosen):
+    instance 0 of the first class of the test split (the train split without test tasks),
+    under its own instruction, mean action, the checkpoint's horizon."""
+    from cfohlr.tasks import load_benchmark
+
+    bench = load_benchmark(ck.cfg.env)
+    split = "test" if bench.tasks("test") else "train"
+    return ReplayRequest(f"{split}:{bench.tasks(split)[0].category}/0", None, True,
+                         ck.cfg.env.horizon)
+
+
+def ship_view(ck: ckpt_io.Checkpoint, progress: Progress | None = None) -> Path:
+    """Record default_request (or take it from the cache) into CHECKPOINT/views/, where a
+    shipped checkpoint carries it, so the Replay page shows the arm on arrival. Returns the
+    file (about 1.6 MB for an ML1 reach episode of 2 x 500 steps)."""
+    request = default_request(ck)
+    rec = cached_recording(ck, request)
+    if rec is None:
+        rec = _run(ck, request, progress)
+    dest = view_file(ck, request)
+    dest.parent.mkdir(exist_ok=True)
+    return rec.save(dest)
+
+
+def record(ck: ckpt_io.Checkpoint, request: ReplayRequest, progress: Progress | None = None,
+           reuse: bool = True) -> tuple[replay.Recording, Path]:
+    """Record the request's meta-episode (or, with `reuse`, load it from the cache or the
+    shipped views/); returns it and its cache file."""
     file = cache_file(ck, request)
-    hit = cached_recording(ck, request)
+    hit = cached_recording(ck, request) if reuse else None
     if hit is not None:
         return hit, file
     rec = _run(ck, request, progress)
@@ -144,3 +187,27 @@ def render_video(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt:
     replay.write_video(frames, tmp, fps=BASE_FPS / every)
     tmp.replace(file)
     return file
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """`python -m workbench.recordings CHECKPOINT...`: store each checkpoint's first Replay
+    recording in its views/ (see ship_view)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m workbench.recordings",
+        description="Store the Replay page's first recording (default_request) in "
+                    "CHECKPOINT/views/, so the page shows it on arrival.")
+    parser.add_argument("checkpoints", nargs="+", type=Path)
+    args = parser.parse_args(argv)
+    for path in args.checkpoints:
+        try:
+            ck = ckpt_io.load(path)
+        except ckpt_io.CheckpointError as e:
+            raise SystemExit(f"error: {e}") from None
+        file = ship_view(ck)
+        print(f"{file} ({file.stat().st_size / 1e6:.2f} MB): {default_request(ck).task}")
+
+
+if __name__ == "__main__":
+    main()
