@@ -52,7 +52,9 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
     if folder is None:
         session.no_checkpoint()
         return [], [], []
-    ck = session.load(folder)
+    # Its config and meta only (no torch): the weights are loaded when Record records, so a
+    # recording on disk (a shipped one too) shows without them.
+    ck = session.describe(folder)
     classes = cached.task_classes(folder)
     st.caption(f"Checkpoint **{checkpoints.label(folder)}** (change it in the sidebar)")
     c1, c2, c3 = st.columns([1, 3, 1])
@@ -98,7 +100,7 @@ def _choose() -> tuple[list[recordings.ReplayRequest], list, list[Path]]:
             with busy, session.progress_box(f"Recording {r.task}"
                                             + (f" with: {r.instruction}" if r.instruction
                                                else "")) as progress:
-                recordings.record(ck, r, progress, reuse=False)
+                recordings.record(session.load(folder), r, progress, reuse=False)
         if todo:
             recs = [cached.recording(f) for f in files]
         rp.record_done(state)
@@ -202,14 +204,15 @@ def _video(folder: Path) -> None:
                             "quicker without a GPU (about 0.03 s a frame, against 0.3 s)")
     if "mp4" not in formats:
         st.caption(MP4_HINT)
-    ck = session.load(folder)
+    ck = session.describe(folder)
     name = exports.stem(folder, "replay", requests[-1].task,
                         "side-by-side" if other is not None else "")
     file = recordings.video_file(ck, requests, fmt, every, quality)
     if not file.exists() and c3.button("Render video", key="replay-video-render"):
         try:
             with session.progress_box("Rendering the video") as progress:
-                recordings.render_video(ck, requests, fmt, every, progress, quality)
+                recordings.render_video(session.load(folder), requests, fmt, every, progress,
+                                        quality)
         except (RenderUnavailableError, RuntimeError) as e:
             st.error(str(e))
     if file.exists():

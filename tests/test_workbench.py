@@ -463,6 +463,20 @@ def test_a_shipped_recording_shows_on_arrival_and_record_again_keeps_it(
     shipped = recordings.view_file(ck, request)
     assert shipped.exists() and not recordings.cache_file(ck, request).exists()
     before = shipped.read_bytes()
+    # In a fresh process: the shipped recording is in the scene without torch (the weights
+    # are loaded when Record records).
+    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
+            f"at = AppTest.from_file({APP!r}, default_timeout=120)\n"
+            "at.query_params['page'] = 'replay'\n"
+            "at.run()\n"
+            "assert not at.exception, at.exception[0].message\n"
+            "assert any(m.label == 'Frame' for m in at.metric), 'no recording shown'\n"
+            "print('torch imported:', json.dumps('torch' in sys.modules), flush=True)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env=os.environ.copy(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    # (viser prints its own lines, at its shutdown too)
+    assert "torch imported: false" in out.stdout.splitlines(), out.stdout[-2000:]
     at = app("replay")
     no_exception(at)
     shown = {k: at.query_params[k] for k in ("split", "task", "instance")}

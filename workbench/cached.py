@@ -291,7 +291,7 @@ def task_classes(folder: Path) -> dict[str, dict[str, tuple[int, str]]]:
     """Per split, each class's number of instances and its instruction."""
     from cfohlr.tasks import load_benchmark
 
-    bench = load_benchmark(session.load(folder).cfg.env)
+    bench = load_benchmark(session.describe(folder).cfg.env)
     out: dict[str, dict[str, tuple[int, str]]] = {}
     for split in ("train", "test"):
         classes: dict[str, tuple[int, str]] = {}

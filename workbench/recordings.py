@@ -19,6 +19,9 @@ from cfohlr.progress import Progress
 from cfohlr.tasks import find_task, open_sampler
 from workbench.replay_scene import BASE_FPS
 
+Described = ckpt_io.Checkpoint | ckpt_io.CheckpointInfo
+"""A loaded checkpoint, or its config and meta alone (no torch): enough to name its files."""
+
 
 @dataclass(frozen=True)
 class ReplayRequest:
@@ -34,7 +37,7 @@ class ReplayRequest:
     seed: int = 0
 
 
-def _instruction(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> tuple[str, str]:
+def _instruction(ck: Described, request: ReplayRequest) -> tuple[str, str]:
     from cfohlr.tasks import load_benchmark
 
     spec = find_task(load_benchmark(ck.cfg.env), request.task)
@@ -42,7 +45,7 @@ def _instruction(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> tuple[str, s
     return spec.instruction, " ".join(text.split())
 
 
-def cache_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
+def cache_file(ck: Described, request: ReplayRequest) -> Path:
     """Where the recording of this request is (or will be) cached."""
     _, text = _instruction(ck, request)
     key = {"kind": "replay", "task": request.task, "instruction": text,
@@ -52,20 +55,20 @@ def cache_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
     return Path(ck.path) / latents.CACHE_DIR / f"replay-{latents.request_key(ck, key)}.npz"
 
 
-def view_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
+def view_file(ck: Described, request: ReplayRequest) -> Path:
     """Where a shipped checkpoint carries this request's recording (CHECKPOINT/views/, beside
     the latent view): read, never written by the page, never deleted."""
     return Path(ck.path) / latents.VIEWS_DIR / cache_file(ck, request).name
 
 
-def stored_file(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> Path:
+def stored_file(ck: Described, request: ReplayRequest) -> Path:
     """The file this request's recording is read from: the cache's (a recording made here),
     else the shipped one in views/, else the cache's, where Record will write it."""
     cached, shipped = cache_file(ck, request), view_file(ck, request)
     return shipped if shipped.exists() and not cached.exists() else cached
 
 
-def cached_recording(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> replay.Recording | None:
+def cached_recording(ck: Described, request: ReplayRequest) -> replay.Recording | None:
     """The recording of this request if it is on disk (a torn or old cache file is dropped; a
     shipped one that cannot be read is passed over)."""
     for file in (cache_file(ck, request), view_file(ck, request)):
@@ -79,7 +82,7 @@ def cached_recording(ck: ckpt_io.Checkpoint, request: ReplayRequest) -> replay.R
     return None
 
 
-def default_request(ck: ckpt_io.Checkpoint) -> ReplayRequest:
+def default_request(ck: Described) -> ReplayRequest:
     """What the Replay page shows first (workbench.replay_player.select with nothing chosen):
     instance 0 of the first class of the test split (the train split without test tasks),
     under its own instruction, mean action, the checkpoint's horizon."""
@@ -151,7 +154,7 @@ VIDEO_SIZE = (240, 320)
 """(height, width) of each recording's picture in an exported video."""
 
 
-def video_file(ck: ckpt_io.Checkpoint, requests: Sequence[ReplayRequest], fmt: str,
+def video_file(ck: Described, requests: Sequence[ReplayRequest], fmt: str,
                every: int, quality: str = "fast") -> Path:
     """Where the video of these recordings (one, or a pair side by side) is cached."""
     names = "+".join(cache_file(ck, r).stem.removeprefix("replay-") for r in requests)
