@@ -103,6 +103,25 @@ def app(page: str = "overview") -> AppTest:
     return at
 
 
+def modules_of_a_fresh_visit(page: str, metric_label: str, modules: tuple[str, ...]) -> list[str]:
+    """Open `page` in a new process (AppTest, the environment as set) and check it drew a
+    metric labelled `metric_label`; returns which of `modules` that visit imported."""
+    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
+            f"at = AppTest.from_file({APP!r}, default_timeout=120)\n"
+            f"at.query_params['page'] = {page!r}\n"
+            "at.run()\n"
+            "assert not at.exception, at.exception[0].message\n"
+            f"assert any(m.label == {metric_label!r} for m in at.metric), 'nothing drawn'\n"
+            f"print('imported:', json.dumps([m for m in {modules!r} if m in sys.modules]),"
+            " flush=True)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env=os.environ.copy(), cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    # (viser prints lines of its own, at its shutdown too)
+    line = next(x for x in out.stdout.splitlines() if x.startswith("imported: "))
+    return json.loads(line.removeprefix("imported: "))
+
+
 def no_exception(at: AppTest) -> None:
     assert not at.exception, [e.message for e in at.exception]
 
@@ -194,17 +213,8 @@ def test_a_stored_latent_view_shows_without_loading_the_weights(
     shutil.copytree(with_checkpoint, copy, ignore=shutil.ignore_patterns("cache", "views"))
     monkeypatch.setenv(checkpoints.ROOTS_ENV, str(copy.parent))
     store_default_view(ckpt_io.load(copy, device="cpu"))
-    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
-            f"at = AppTest.from_file({APP!r}, default_timeout=120)\n"
-            "at.query_params['page'] = 'latents'\n"
-            "at.run()\n"
-            "assert not at.exception, at.exception[0].message\n"
-            "assert any(m.label == 'Points' for m in at.metric), 'no view drawn'\n"
-            "print(json.dumps([m for m in ('torch', 'openTSNE') if m in sys.modules]))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, env=os.environ.copy(), cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == []  # nor t-SNE: its embeddings too
+    # nor t-SNE: its embeddings are stored too
+    assert modules_of_a_fresh_visit("latents", "Points", ("torch", "openTSNE")) == []
 
 
 def test_progress_text_estimates_the_time_left() -> None:
@@ -465,18 +475,7 @@ def test_a_shipped_recording_shows_on_arrival_and_record_again_keeps_it(
     before = shipped.read_bytes()
     # In a fresh process: the shipped recording is in the scene without torch (the weights
     # are loaded when Record records).
-    code = ("import sys, json; from streamlit.testing.v1 import AppTest\n"
-            f"at = AppTest.from_file({APP!r}, default_timeout=120)\n"
-            "at.query_params['page'] = 'replay'\n"
-            "at.run()\n"
-            "assert not at.exception, at.exception[0].message\n"
-            "assert any(m.label == 'Frame' for m in at.metric), 'no recording shown'\n"
-            "print('torch imported:', json.dumps('torch' in sys.modules), flush=True)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300, env=os.environ.copy(), cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-2000:]
-    # (viser prints its own lines, at its shutdown too)
-    assert "torch imported: false" in out.stdout.splitlines(), out.stdout[-2000:]
+    assert modules_of_a_fresh_visit("replay", "Frame", ("torch",)) == []
     at = app("replay")
     no_exception(at)
     shown = {k: at.query_params[k] for k in ("split", "task", "instance")}
