@@ -6,7 +6,8 @@ timed once per round from the user's action to what the page shows:
              the Overview's title (title_s) -> its first plot is drawn (first_plot_s); the
              browser is already open. Then the same for a bare app (bare_*: one title, one
              three-point plotly chart): the floor that Streamlit and plotly.js set
-    gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes
+    gates    Enter on an edited instruction (Expert gates) -> the total variation shown changes;
+             then the same in a bare app (bare_edit_s: a text input and a metric), the floor
     export   a PNG of the Overview's chart: the click -> the file downloaded
     replay   arrival at the page's first view (shipped in views/) -> the arm drawn; Record
              (another task, nothing cached) -> the scene's frame on the page -> the arm drawn in it;
@@ -131,6 +132,30 @@ st.plotly_chart(go.Figure(go.Scatter(x=[0, 1, 2], y=[0.0, 0.5, 0.4])))
 three-point chart, nothing of the workbench's."""
 
 
+BARE_EDIT_APP = """import streamlit as st
+
+text = st.text_input("Instruction (press Enter to update)", "reach the goal")
+st.metric("Total variation", f"{(sum(map(ord, text)) % 997) / 997:.3f}")
+"""
+"""The floor of the gates row: Enter in a text input -> a metric computed from it, redrawn (one
+Streamlit round trip, no figure, no model)."""
+
+
+def bare_edits(browser, tmp: Path, tree: Path, rounds: int) -> list[float]:
+    """gate_edits against BARE_EDIT_APP on a server of its own."""
+    app = tmp / "bare_edit_app.py"
+    app.write_text(BARE_EDIT_APP)
+    server = Server(tmp / "streamlit-bare-edit.log", tree, script=str(app))
+    tab = browser.new_page(viewport={"width": 1440, "height": 1000})
+    try:
+        server.wait_healthy()
+        tab.goto(server.url + "/")
+        return _edits(tab, rounds)
+    finally:
+        tab.close()
+        server.stop()
+
+
 def startup(browser, tmp: Path, tree: Path) -> dict[str, float]:
     """One cold start: a new server, a new tab at the Overview (its title drawn, then its first
     plot); then the same for BARE_APP, the floor any Streamlit page with a plotly chart has
@@ -161,6 +186,10 @@ def gate_edits(tab, url: str, roots: Path, rounds: int) -> list[float]:
     # shown to 3 decimals may not change).
     tab.goto(url + f"/?page=gates&checkpoint={roots / Path(GATES_CHECKPOINT).name}")
     tab.get_by_role("heading", name="Expert gates").first.wait_for()
+    return _edits(tab, rounds)
+
+
+def _edits(tab, rounds: int) -> list[float]:
     _settled(tab)
     box = tab.get_by_label("Instruction (press Enter to update)")
     metric = tab.locator("[data-testid='stMetric']").filter(has_text="Total variation")
@@ -395,6 +424,7 @@ def rows(browser, tmp: Path, tree: Path, which: list[str], rounds: int) -> dict[
             tab.set_default_timeout(120_000)
             if "gates" in which:
                 result["gate_edit_s"] = gate_edits(tab, server.url, roots, 4 * rounds)
+                result["bare_edit_s"] = bare_edits(browser, tmp, tree, 4 * rounds)
             if "export" in which:
                 result["png_export_s"] = png_exports(tab, server.url, rounds)
             if "replay" in which:
