@@ -5,7 +5,7 @@ fresh cache each round, for each source tree given (an older commit's worktree f
 the trees alternating round by round so that they share the machine's load.
 
     .venv/bin/python benchmarks/video_export.py [--checkpoint checkpoints/ml1-reach-cfohlr-s0]
-        [--tree DIR ...] [--quality fast full] [--rounds 3] [--every 4]
+        [--tree DIR ...] [--quality fast full] [--rounds 3] [--every 4] [--exports 1]
 
 A tree whose render_video has no quality argument (before it existed) renders at full quality.
 """
@@ -27,21 +27,24 @@ import inspect, json, shutil, sys, tempfile, time
 from pathlib import Path
 from cfohlr import checkpoint as ckpt_io
 from workbench import recordings
-src, every, quality = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+src, every, quality, n = sys.argv[1], int(sys.argv[2]), sys.argv[3], int(sys.argv[4])
 tmp = Path(tempfile.mkdtemp()) / "ck"
 shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("cache", "optim.pt", "vae_buffer*"))
 ck = ckpt_io.load(tmp, device="cpu")
-task = f"test:{ck.cfg.env.ml1_class}/0" if ck.cfg.env.benchmark == "ml1" else None
-request = recordings.ReplayRequest(task or "train:reach-v3/0", None, True, None)
-recordings.record(ck, request)  # the page records before it exports; not timed
 kw = {"quality": quality} if "quality" in inspect.signature(recordings.render_video).parameters \
     else {}
 if not kw and quality != "full":  # a tree from before the choice renders at full quality only
     print(json.dumps({"skipped": True}))
     sys.exit(0)
-t0 = time.perf_counter()
-file = recordings.render_video(ck, [request], "gif", every, **kw)
-print(json.dumps({"s": time.perf_counter() - t0, "bytes": file.stat().st_size,
+seconds = []
+for i in range(n):  # instance i of the class; the first export of the process, then later ones
+    task = f"test:{ck.cfg.env.ml1_class}/{i}" if ck.cfg.env.benchmark == "ml1" else None
+    request = recordings.ReplayRequest(task or f"train:reach-v3/{i}", None, True, None)
+    recordings.record(ck, request)  # the page records before it exports; not timed
+    t0 = time.perf_counter()
+    file = recordings.render_video(ck, [request], "gif", every, **kw)
+    seconds.append(time.perf_counter() - t0)
+print(json.dumps({"s": seconds[0], "later_s": seconds[1:], "bytes": file.stat().st_size,
                   "quality": kw.get("quality", "full")}))
 shutil.rmtree(tmp.parent)
 """
@@ -54,6 +57,10 @@ def main() -> None:
     parser.add_argument("--quality", nargs="+", default=["fast", "full"])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--every", type=int, default=4)
+    parser.add_argument("--exports", type=int, default=1,
+                        help="exports per process (other instances): the first pays for the "
+                             "renderer's start, the later ones are what a workbench that has "
+                             "exported before waits")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
@@ -63,7 +70,8 @@ def main() -> None:
         for tree in args.tree:
             for quality in args.quality:
                 out = subprocess.run([sys.executable, "-c", CHILD, args.checkpoint,
-                                      str(args.every), quality], cwd=tree, capture_output=True,
+                                      str(args.every), quality, str(args.exports)], cwd=tree,
+                                     capture_output=True,
                                      text=True, env={**env, "PYTHONPATH": str(tree)}, timeout=900)
                 if out.returncode != 0:
                     raise SystemExit(f"{tree}: {out.stderr[-1500:]}")
@@ -71,6 +79,8 @@ def main() -> None:
                 if got.get("skipped"):
                     continue
                 times.setdefault(f"{tree} {got['quality']}", []).append(got["s"])
+                if got.get("later_s"):
+                    times.setdefault(f"{tree} {got['quality']} later", []).extend(got["later_s"])
     load = os.getloadavg()[0]
     print(f"GIF export, every {args.every}th frame, {args.rounds} rounds, load avg {load:.1f}")
     for name, ts in times.items():
