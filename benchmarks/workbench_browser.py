@@ -240,6 +240,15 @@ def _red_fraction(png: bytes) -> float:
     return float(red.mean())
 
 
+def _until_red(tab, target=None, timeout: float = 300.0) -> None:
+    """Wait until a screenshot of `target` (a locator in the tab; None: the tab) shows the arm's
+    red over 0.5% of it."""
+    shot = (target or tab).screenshot
+    end = time.perf_counter() + timeout
+    while time.perf_counter() < end and _red_fraction(shot()) <= 0.005:
+        tab.wait_for_timeout(250)
+
+
 def _cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of a process so far, all its threads (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -296,9 +305,7 @@ def replay_record(tab, url: str, roots: Path, rounds: int,
         record = tab.get_by_role("button", name="Record", exact=True)
         frame.or_(record).first.wait_for(timeout=300_000)
         if not record.count():  # a tree whose checkpoint ships no recording: nothing to time
-            end = time.perf_counter() + 300
-            while time.perf_counter() < end and _red_fraction(frame.screenshot()) <= 0.005:
-                tab.wait_for_timeout(250)
+            _until_red(tab, frame)
             out["arrival_to_arm_s"].append(time.perf_counter() - t0)
         tab.goto(url + f"/?page=replay&checkpoint={roots / Path(REPLAY_CHECKPOINT).name}"
                  f"&split=test&task=reach-v3&instance={r + 1}")
@@ -313,23 +320,12 @@ def replay_record(tab, url: str, roots: Path, rounds: int,
         # A screenshot waits for the canvas's next frame: the time is taken when the first one
         # that shows the arm (over 0.5% of the frame) is back, an upper bound by the time a
         # screenshot takes once frames come quickly (0.2-0.5 s here).
-        end = time.perf_counter() + 300
-        while time.perf_counter() < end:
-            if _red_fraction(frame.screenshot()) > 0.005:
-                break
-            tab.wait_for_timeout(250)
+        _until_red(tab, frame)
         out["record_to_arm_s"].append(time.perf_counter() - t0)
         if pid is not None:
             for k, v in replay_costs(tab, pid).items():
                 out.setdefault(k, []).append(v)
     return out
-
-
-def _until_red(tab, timeout: float = 300.0) -> None:
-    """Wait until a screenshot of the tab shows the arm's red over 0.5% of it."""
-    end = time.perf_counter() + timeout
-    while time.perf_counter() < end and _red_fraction(tab.screenshot()) <= 0.005:
-        tab.wait_for_timeout(250)
 
 
 def viser_scenes(browser, tmp: Path, rounds: int) -> dict[str, list[float]]:

@@ -290,16 +290,9 @@ def success_pct(values: list[float] | np.ndarray) -> str:
 def task_classes(folder: Path) -> dict[str, dict[str, tuple[int, str]]]:
     """Per split, each class's number of instances and its instruction."""
     from cfohlr.tasks import load_benchmark
+    from workbench.replay_player import classes_by_split
 
-    bench = load_benchmark(session.describe(folder).cfg.env)
-    out: dict[str, dict[str, tuple[int, str]]] = {}
-    for split in ("train", "test"):
-        classes: dict[str, tuple[int, str]] = {}
-        for t in bench.tasks(split):
-            n, _ = classes.get(t.category, (0, t.instruction))
-            classes[t.category] = (n + 1, t.instruction)
-        out[split] = classes
-    return out
+    return classes_by_split(load_benchmark(session.describe(folder).cfg.env))
 
 
 def counterfactual_rows(cf: gates.Counterfactual) -> dict[str, dict[str, str]]:

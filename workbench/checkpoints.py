@@ -106,24 +106,17 @@ def r2_test_success(path: Path) -> float | None:
 def is_goal_given(path: Path) -> bool:
     """True when the checkpoint's agent was given the hidden goal: the oracle (the goal in the
     observation) or Million's setting (the goal in its instruction)."""
-    from cfohlr.config_migration import CONFIG_FILE
-
-    folder = ckpt_io.resolve(path)
-    try:
-        stamp = (folder / CONFIG_FILE).stat().st_mtime_ns
-    except OSError:
-        return False
-    return _goal_given(str(folder), stamp)
+    return _goal_given(ckpt_io.resolve(path), stamp(path))
 
 
 @lru_cache(maxsize=1024)
-def _goal_given(folder: str, stamp: int) -> bool:
-    # Cached by the config's mtime: the picker asks for every checkpoint on every run, and a
-    # config read (parsed into a Config) costs a few ms.
+def _goal_given(folder: Path, stamp: float) -> bool:
+    # Cached by the save (as _benchmark): the picker asks for every checkpoint on every run,
+    # and a config read (parsed into a Config) costs a few ms.
     from cfohlr.config_migration import ConfigFileError, read_config
 
     try:
-        return read_config(Path(folder)).goal_given
+        return read_config(folder).goal_given
     except (OSError, ConfigFileError):
         return False
 

@@ -17,6 +17,7 @@ from cfohlr import checkpoint as ckpt_io
 from cfohlr.analysis import gates, latents, replay
 from cfohlr.progress import Progress
 from cfohlr.tasks import find_task, open_sampler
+from workbench import replay_player as rp
 from workbench.replay_scene import BASE_FPS
 
 Described = ckpt_io.Checkpoint | ckpt_io.CheckpointInfo
@@ -55,42 +56,49 @@ def cache_file(ck: Described, request: ReplayRequest) -> Path:
     return Path(ck.path) / latents.CACHE_DIR / f"replay-{latents.request_key(ck, key)}.npz"
 
 
+def _shipped(cached: Path) -> Path:
+    # The same name in CHECKPOINT/views/ as in CHECKPOINT/cache/.
+    return cached.parent.parent / latents.VIEWS_DIR / cached.name
+
+
 def view_file(ck: Described, request: ReplayRequest) -> Path:
     """Where a shipped checkpoint carries this request's recording (CHECKPOINT/views/, beside
     the latent view): read, never written by the page, never deleted."""
-    return Path(ck.path) / latents.VIEWS_DIR / cache_file(ck, request).name
+    return _shipped(cache_file(ck, request))
 
 
 def stored_file(ck: Described, request: ReplayRequest) -> Path:
     """The file this request's recording is read from: the cache's (a recording made here),
     else the shipped one in views/, else the cache's, where Record will write it."""
-    cached, shipped = cache_file(ck, request), view_file(ck, request)
+    cached = cache_file(ck, request)
+    shipped = _shipped(cached)
     return shipped if shipped.exists() and not cached.exists() else cached
 
 
 def cached_recording(ck: Described, request: ReplayRequest) -> replay.Recording | None:
     """The recording of this request if it is on disk (a torn or old cache file is dropped; a
     shipped one that cannot be read is passed over)."""
-    for file in (cache_file(ck, request), view_file(ck, request)):
+    cached = cache_file(ck, request)
+    for file in (cached, _shipped(cached)):
         if not file.exists():
             continue
         try:
             return replay.load_recording(file)
         except (ValueError, OSError, KeyError):
-            if file.parent.name == latents.CACHE_DIR:
+            if file == cached:
                 file.unlink(missing_ok=True)
     return None
 
 
 def default_request(ck: Described) -> ReplayRequest:
-    """What the Replay page shows first (workbench.replay_player.select with nothing chosen):
-    instance 0 of the first class of the test split (the train split without test tasks),
-    under its own instruction, mean action, the checkpoint's horizon."""
+    """What the Replay page shows first: the task workbench.replay_player.select picks with
+    nothing chosen (instance 0 of the first class of the test split, or of the train split
+    without test tasks), under its own instruction, mean action, the checkpoint's horizon."""
     from cfohlr.tasks import load_benchmark
 
-    bench = load_benchmark(ck.cfg.env)
-    split = "test" if bench.tasks("test") else "train"
-    return ReplayRequest(f"{split}:{bench.tasks(split)[0].category}/0", None, True,
+    classes = rp.classes_by_split(load_benchmark(ck.cfg.env))
+    sel = rp.select({}, {}, classes, key_of=lambda names: rp.TASK_KEY)
+    return ReplayRequest(f"{sel.split}:{sel.category}/{sel.instance}", None, True,
                          ck.cfg.env.horizon)
 
 

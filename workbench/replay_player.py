@@ -236,6 +236,20 @@ def apply_link(state: MutableMapping[str, Any], link: ReplayLink) -> None:
         state[f"{INSTRUCTION}{link.category}"] = link.instruction
 
 
+def classes_by_split(bench: Any) -> dict[str, dict[str, tuple[int, str]]]:
+    """What `select` chooses from: per split ("train", "test"), each task class of the
+    benchmark (cfohlr.tasks.Benchmark), in its order, with its instance count and its own
+    instruction."""
+    out: dict[str, dict[str, tuple[int, str]]] = {}
+    for split in ("train", "test"):
+        classes: dict[str, tuple[int, str]] = {}
+        for t in bench.tasks(split):
+            n, _ = classes.get(t.category, (0, t.instruction))
+            classes[t.category] = (n + 1, t.instruction)
+        out[split] = classes
+    return out
+
+
 def select(state: MutableMapping[str, Any], params: Mapping[str, str],
            classes: Mapping[str, Mapping[str, tuple[int, str]]],
            key_of: Callable[[list[str]], str], link_category: str | None = None) -> Selection:
